@@ -1,0 +1,674 @@
+"""The dataset format: one reader and writer, shared by datagen, core and the Blender add-on.
+
+Layout (documented in ``docs/DATASET_FORMAT.md``)::
+
+    <dataset>/
+      manifest.json              format_version, generator, Blender version, seed, settings,
+                                 conventions, classes, instances (seed, status, sha256s)
+      splits/{train,val,test}.lst
+      <class>/<instance>/
+        params.json  mesh.ply  cameras.json  points.npz  pointcloud.npz
+        rgb/000000.png  depth/000000.exr  normal/000000.exr
+
+Readers validate and reject what they do not understand with :class:`DatasetError`, whose message
+starts with the offending file. Writers never leave a half-written instance: an instance is built in
+a temporary sibling directory and renamed into place (:func:`atomic_instance_dir`), and every
+single file is written to a temporary name and renamed (:func:`atomic_write_bytes`).
+
+Imports numpy and the standard library only (trimesh, OpenEXR and Pillow are imported lazily by the
+functions that need them), so the Blender add-on can use it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import conventions as cv
+
+FORMAT_VERSION = 1
+SUPPORTED_FORMAT_VERSIONS = (1,)
+SPLITS = ("train", "val", "test")
+TMP_PREFIX = ".tmp-"
+
+MANIFEST = "manifest.json"
+CAMERAS = "cameras.json"
+PARAMS = "params.json"
+MESH = "mesh.ply"
+POINTS = "points.npz"
+POINTCLOUD = "pointcloud.npz"
+
+
+class DatasetError(ValueError):
+    """A dataset file that is missing, malformed or of a version this reader does not know.
+
+    ``str(err)`` is ``"<path>: <what is wrong>"``.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Atomic writes
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same directory and a rename, so a
+    reader (or a kill) never sees a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+@contextlib.contextmanager
+def atomic_instance_dir(final: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary directory beside ``final``; on success rename it to ``final``.
+
+    On any exception (including KeyboardInterrupt) the temporary directory is removed and
+    ``final`` is untouched. A process killed with SIGKILL leaves only a ``.tmp-*`` sibling, which
+    :func:`remove_stale_temporaries` deletes on the next run. An existing ``final`` is replaced
+    only once the new one is complete.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final.name}-", dir=final.parent))
+    try:
+        yield tmp
+        if final.exists():
+            old = final.with_name(f"{TMP_PREFIX}old-{final.name}")
+            if old.exists():
+                shutil.rmtree(old)
+            os.rename(final, old)
+            os.rename(tmp, final)
+            shutil.rmtree(old)
+        else:
+            os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def remove_stale_temporaries(root: str | os.PathLike[str]) -> list[Path]:
+    """Delete ``.tmp-*`` leftovers of killed runs under ``root`` (two levels deep). Returns them."""
+    root = Path(root)
+    removed = []
+    if not root.exists():
+        return removed
+    for pattern in (f"{TMP_PREFIX}*", f"*/{TMP_PREFIX}*"):
+        for p in root.glob(pattern):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------
+# JSON helpers
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """Parse a JSON file; a missing or malformed file raises :class:`DatasetError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise DatasetError(path, f"not UTF-8 text ({e})") from None
+    except json.JSONDecodeError as e:
+        raise DatasetError(path, f"not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+
+
+def _require(obj: Any, key: str, kind: type | tuple[type, ...], path: Path, where: str = "") -> Any:
+    if not isinstance(obj, dict) or key not in obj:
+        raise DatasetError(path, f"missing key {where}{key!r}")
+    value = obj[key]
+    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise DatasetError(path, f"{where}{key!r} must be {names}, got {type(value).__name__}")
+    return value
+
+
+# ----------------------------------------------------------------------------------------------
+# Cameras
+
+
+@dataclass
+class View:
+    """One posed view.
+
+    K: (3, 3) intrinsics in pixels; c2w: (4, 4) OpenCV camera-to-world (world frame, metres);
+    width, height in pixels; near, far in metres (planar depth range of the scene);
+    rgb, depth, normal: paths relative to the instance directory (None when absent).
+    """
+
+    K: np.ndarray
+    c2w: np.ndarray
+    width: int
+    height: int
+    near: float = 0.0
+    far: float = 0.0
+    rgb: str | None = None
+    depth: str | None = None
+    normal: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "K": np.asarray(self.K, dtype=float).tolist(),
+            "c2w": np.asarray(self.c2w, dtype=float).tolist(),
+            "width": int(self.width),
+            "height": int(self.height),
+            "near": float(self.near),
+            "far": float(self.far),
+            "rgb": self.rgb,
+            "depth": self.depth,
+            "normal": self.normal,
+        }
+
+
+def cameras_json(views: list[View], extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    doc = {
+        "format_version": FORMAT_VERSION,
+        "conventions": dict(cv.CONVENTIONS),
+        "views": [v.to_json() for v in views],
+    }
+    if extra:
+        doc.update(extra)
+    return doc
+
+
+def write_cameras(path: str | os.PathLike[str], views: list[View], extra: dict[str, Any] | None = None) -> None:
+    """Write ``cameras.json`` (atomically)."""
+    atomic_write_json(path, cameras_json(views, extra))
+
+
+def parse_cameras(doc: Any, path: Path) -> list[View]:
+    """Validate a parsed ``cameras.json`` document; errors name ``path`` and the view index."""
+    if not isinstance(doc, dict):
+        raise DatasetError(path, "top level must be a JSON object")
+    version = _require(doc, "format_version", int, path)
+    if version not in SUPPORTED_FORMAT_VERSIONS:
+        raise DatasetError(
+            path, f"format_version {version} is not supported (this reader knows {SUPPORTED_FORMAT_VERSIONS})"
+        )
+    raw = _require(doc, "views", list, path)
+    views = []
+    for i, v in enumerate(raw):
+        where = f"views[{i}]."
+        try:
+            K = cv.check_K(_require(v, "K", list, path, where))
+            c2w = cv.check_c2w(_require(v, "c2w", list, path, where))
+        except cv.ConventionError as e:
+            raise DatasetError(path, f"views[{i}]: {e}") from None
+        except (TypeError, ValueError) as e:
+            if isinstance(e, DatasetError):
+                raise
+            raise DatasetError(path, f"views[{i}]: K and c2w must be numeric matrices ({e})") from None
+        width = _require(v, "width", int, path, where)
+        height = _require(v, "height", int, path, where)
+        if width <= 0 or height <= 0:
+            raise DatasetError(path, f"views[{i}]: width and height must be positive")
+        near = float(v.get("near", 0.0))
+        far = float(v.get("far", 0.0))
+        files = {}
+        for key in ("rgb", "depth", "normal"):
+            value = v.get(key)
+            if value is not None and not isinstance(value, str):
+                raise DatasetError(path, f"views[{i}].{key} must be a relative path or null")
+            if value is not None and (Path(value).is_absolute() or ".." in Path(value).parts):
+                raise DatasetError(path, f"views[{i}].{key} must stay inside the instance: {value!r}")
+            files[key] = value
+        views.append(View(K=K, c2w=c2w, width=width, height=height, near=near, far=far, **files))
+    return views
+
+
+def read_cameras(path: str | os.PathLike[str]) -> list[View]:
+    """Read and validate a ``cameras.json``."""
+    path = Path(path)
+    return parse_cameras(read_json(path), path)
+
+
+# ----------------------------------------------------------------------------------------------
+# Occupancy Networks arrays
+
+
+@dataclass
+class Points:
+    """``points.npz``: query points (N, 3) float32 in the canonical frame, occupancies (N,) bool,
+    and loc (3,), scale: world = canonical * scale + loc."""
+
+    points: np.ndarray
+    occupancies: np.ndarray
+    loc: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float32))
+    scale: float = 1.0
+
+
+@dataclass
+class PointCloud:
+    """``pointcloud.npz``: surface points (N, 3) and outward unit normals (N, 3), float32,
+    canonical frame; loc, scale as in :class:`Points`."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    loc: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float32))
+    scale: float = 1.0
+
+
+def _npz_bytes(**arrays: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def write_points(path: str | os.PathLike[str], p: Points) -> None:
+    """Write ``points.npz`` in the Occupancy Networks layout (occupancies bit-packed with
+    ``np.packbits``)."""
+    pts = np.asarray(p.points, dtype=np.float32)
+    occ = np.asarray(p.occupancies, dtype=bool)
+    if pts.ndim != 2 or pts.shape[1] != 3 or occ.shape != (pts.shape[0],):
+        raise ValueError(f"points must be (N, 3) with occupancies (N,), got {pts.shape}, {occ.shape}")
+    atomic_write_bytes(
+        path,
+        _npz_bytes(
+            points=pts,
+            occupancies=np.packbits(occ),
+            loc=np.asarray(p.loc, dtype=np.float32),
+            scale=np.float32(p.scale),
+        ),
+    )
+
+
+def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise DatasetError(path, f"missing arrays {missing} (has {sorted(z.files)})")
+            return {k: z[k] for k in z.files}
+    except DatasetError:
+        raise
+    except Exception as e:  # zipfile.BadZipFile, ValueError (pickled objects), OSError, ...
+        raise DatasetError(path, f"not a readable .npz file ({e})") from None
+
+
+def _check_points_array(path: Path, name: str, a: np.ndarray) -> np.ndarray:
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise DatasetError(path, f"{name} must have shape (N, 3), got {a.shape}")
+    a = a.astype(np.float32)
+    if not np.all(np.isfinite(a)):
+        raise DatasetError(path, f"{name} contains NaN or infinite values")
+    return a
+
+
+def read_points(path: str | os.PathLike[str]) -> Points:
+    """Read ``points.npz`` (ours or the original Occupancy Networks files, float16 or float32)."""
+    path = Path(path)
+    z = _load_npz(path, ("points", "occupancies"))
+    pts = _check_points_array(path, "points", z["points"])
+    occ = np.unpackbits(z["occupancies"])[: len(pts)].astype(bool)
+    if len(occ) != len(pts):
+        raise DatasetError(path, f"occupancies hold {len(occ)} bits for {len(pts)} points")
+    return Points(pts, occ, z.get("loc", np.zeros(3, np.float32)), float(z.get("scale", 1.0)))
+
+
+def write_pointcloud(path: str | os.PathLike[str], pc: PointCloud) -> None:
+    """Write ``pointcloud.npz`` in the Occupancy Networks layout."""
+    pts = np.asarray(pc.points, dtype=np.float32)
+    nrm = np.asarray(pc.normals, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
+        raise ValueError(f"points and normals must both be (N, 3), got {pts.shape}, {nrm.shape}")
+    atomic_write_bytes(
+        path,
+        _npz_bytes(
+            points=pts, normals=nrm, loc=np.asarray(pc.loc, dtype=np.float32), scale=np.float32(pc.scale)
+        ),
+    )
+
+
+def read_pointcloud(path: str | os.PathLike[str]) -> PointCloud:
+    path = Path(path)
+    z = _load_npz(path, ("points", "normals"))
+    pts = _check_points_array(path, "points", z["points"])
+    nrm = _check_points_array(path, "normals", z["normals"])
+    if nrm.shape != pts.shape:
+        raise DatasetError(path, f"normals {nrm.shape} do not match points {pts.shape}")
+    if len(pts) == 0:
+        raise DatasetError(path, "the point cloud is empty")
+    return PointCloud(pts, nrm, z.get("loc", np.zeros(3, np.float32)), float(z.get("scale", 1.0)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Images (lazy imports: Pillow for PNG, OpenEXR for float images)
+
+
+def read_rgba(path: str | os.PathLike[str]) -> np.ndarray:
+    """(H, W, 4) uint8 sRGB with straight alpha."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGBA"))
+    except Exception as e:
+        raise DatasetError(path, f"not a readable image ({e})") from None
+
+
+def composite(rgba: np.ndarray, background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
+    """(H, W, 4) uint8 straight-alpha sRGB -> (H, W, 3) float32 in [0, 1] over ``background``.
+
+    Blends in sRGB space, as SRN/pixelNeRF loaders do with their white backgrounds.
+    """
+    a = rgba[..., 3:4].astype(np.float32) / 255.0
+    rgb = rgba[..., :3].astype(np.float32) / 255.0
+    return rgb * a + np.asarray(background, np.float32) * (1.0 - a)
+
+
+def write_exr(path: str | os.PathLike[str], channels: dict[str, np.ndarray]) -> None:
+    """Write float32 channels (each (H, W)) to a single-part scanline EXR, ZIP-compressed, atomically."""
+    import OpenEXR
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    chans = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}
+    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=".exr", dir=path.parent)
+    os.close(fd)
+    try:
+        with OpenEXR.File(header, chans) as f:
+            f.write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def read_exr(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """All channels of the first part of an EXR, as float32 arrays keyed by channel name."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            return {k: np.asarray(c.pixels, dtype=np.float32) for k, c in f.parts[0].channels.items()}
+    except Exception as e:
+        raise DatasetError(path, f"not a readable OpenEXR file ({e})") from None
+
+
+def write_depth(path: str | os.PathLike[str], depth: np.ndarray) -> None:
+    """Planar depth (H, W) float32 metres, 0 = background, as channel ``Z``."""
+    write_exr(path, {"Z": depth})
+
+
+def read_depth(path: str | os.PathLike[str]) -> np.ndarray:
+    ch = read_exr(path)
+    if "Z" not in ch:
+        raise DatasetError(path, f"no 'Z' channel (has {sorted(ch)})")
+    return ch["Z"]
+
+
+def write_normal(path: str | os.PathLike[str], normal: np.ndarray) -> None:
+    """World-frame unit normals (H, W, 3) float32, 0 = background, as channels X, Y, Z."""
+    write_exr(path, {"X": normal[..., 0], "Y": normal[..., 1], "Z": normal[..., 2]})
+
+
+def read_normal(path: str | os.PathLike[str]) -> np.ndarray:
+    ch = read_exr(path)
+    if not {"X", "Y", "Z"} <= set(ch):
+        raise DatasetError(path, f"needs channels X, Y, Z (has {sorted(ch)})")
+    return np.stack([ch["X"], ch["Y"], ch["Z"]], axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Manifest
+
+
+def new_manifest(
+    *,
+    seed: int,
+    settings: dict[str, Any],
+    classes: list[str],
+    generator_version: str,
+    blender_version: str | None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """A fresh manifest document (no instances yet)."""
+    doc = {
+        "format_version": FORMAT_VERSION,
+        "generator": {"name": "neural-scenes-datagen", "version": generator_version},
+        "blender_version": blender_version,
+        "seed": int(seed),
+        "settings": settings,
+        "conventions": dict(cv.CONVENTIONS),
+        "classes": list(classes),
+        "instances": {},
+    }
+    if extra:
+        doc.update(extra)
+    return doc
+
+
+def validate_manifest(doc: Any, path: Path) -> dict[str, Any]:
+    """Check a parsed manifest; raise :class:`DatasetError` naming ``path`` and the problem."""
+    if not isinstance(doc, dict):
+        raise DatasetError(path, "top level must be a JSON object")
+    version = _require(doc, "format_version", int, path)
+    if version not in SUPPORTED_FORMAT_VERSIONS:
+        raise DatasetError(
+            path,
+            f"format_version {version} is not supported (this reader knows {SUPPORTED_FORMAT_VERSIONS}); "
+            "upgrade neural-scenes or re-render the dataset",
+        )
+    _require(doc, "generator", dict, path)
+    _require(doc, "seed", int, path)
+    _require(doc, "settings", dict, path)
+    conv = _require(doc, "conventions", dict, path)
+    for key, value in cv.CONVENTIONS.items():
+        if conv.get(key) != value:
+            raise DatasetError(path, f"conventions[{key!r}] is {conv.get(key)!r}, this reader expects {value!r}")
+    _require(doc, "classes", list, path)
+    instances = _require(doc, "instances", dict, path)
+    for iid, rec in instances.items():
+        if not isinstance(rec, dict) or "seed" not in rec or "status" not in rec:
+            raise DatasetError(path, f"instances[{iid!r}] needs 'seed' and 'status'")
+        if iid.count("/") != 1:
+            raise DatasetError(path, f"instance id {iid!r} must be '<class>/<instance>'")
+    return doc
+
+
+# ----------------------------------------------------------------------------------------------
+# Reader
+
+
+class Instance:
+    """One instance directory ``<dataset>/<class>/<name>``; files are read on demand."""
+
+    def __init__(self, root: Path, instance_id: str, record: dict[str, Any] | None = None) -> None:
+        self.root = Path(root)
+        self.id = instance_id
+        self.class_name, self.name = instance_id.split("/")
+        self.record = record or {}
+        self._views: list[View] | None = None
+
+    def __repr__(self) -> str:
+        return f"Instance({self.id!r} at {self.root})"
+
+    def path(self, relative: str) -> Path:
+        return self.root / relative
+
+    def params(self) -> dict[str, Any]:
+        params = read_json(self.root / PARAMS)
+        if not isinstance(params, dict):
+            raise DatasetError(self.root / PARAMS, "top level must be a JSON object")
+        return params
+
+    @property
+    def mesh_path(self) -> Path:
+        return self.root / MESH
+
+    def load_mesh(self) -> Any:
+        """The watertight ground-truth mesh (canonical frame) as a ``trimesh.Trimesh``."""
+        import trimesh
+
+        if not self.mesh_path.is_file():
+            raise DatasetError(self.mesh_path, "file is missing")
+        try:
+            return trimesh.load(self.mesh_path, process=False, force="mesh")
+        except Exception as e:
+            raise DatasetError(self.mesh_path, f"not a readable mesh ({e})") from None
+
+    def views(self) -> list[View]:
+        if self._views is None:
+            self._views = read_cameras(self.root / CAMERAS)
+        return self._views
+
+    def load_points(self) -> Points:
+        return read_points(self.root / POINTS)
+
+    def load_pointcloud(self) -> PointCloud:
+        return read_pointcloud(self.root / POINTCLOUD)
+
+    def _view_file(self, i: int, key: str) -> Path:
+        rel = getattr(self.views()[i], key)
+        if rel is None:
+            raise DatasetError(self.root / CAMERAS, f"views[{i}] has no {key} file")
+        return self.root / rel
+
+    def load_rgba(self, i: int) -> np.ndarray:
+        """View ``i``'s image, (H, W, 4) uint8."""
+        return read_rgba(self._view_file(i, "rgb"))
+
+    def load_depth(self, i: int) -> np.ndarray:
+        """View ``i``'s planar depth, (H, W) float32 metres, 0 = background."""
+        return read_depth(self._view_file(i, "depth"))
+
+    def load_normal(self, i: int) -> np.ndarray:
+        """View ``i``'s world-frame normals, (H, W, 3) float32, 0 = background."""
+        return read_normal(self._view_file(i, "normal"))
+
+
+class Dataset:
+    """A validated dataset on disk. ``Dataset(root)`` reads and checks ``manifest.json``."""
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(self.root, "dataset directory does not exist")
+        self.manifest_path = self.root / MANIFEST
+        self.manifest = validate_manifest(read_json(self.manifest_path), self.manifest_path)
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.root)!r}, {len(self.instance_ids())} instances)"
+
+    @property
+    def seed(self) -> int:
+        return int(self.manifest["seed"])
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        return self.manifest["settings"]
+
+    def instance_ids(self, status: str = "complete") -> list[str]:
+        return sorted(i for i, r in self.manifest["instances"].items() if r["status"] == status)
+
+    def split(self, name: str) -> list[str]:
+        """Instance ids listed in ``splits/<name>.lst`` (all complete instances if absent)."""
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r}; expected one of {SPLITS}")
+        path = self.root / "splits" / f"{name}.lst"
+        if not path.is_file():
+            return self.instance_ids()
+        ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+        known = self.manifest["instances"]
+        for iid in ids:
+            if iid not in known:
+                raise DatasetError(path, f"lists {iid!r}, which the manifest does not know")
+        return ids
+
+    def instance(self, instance_id: str) -> Instance:
+        rec = self.manifest["instances"].get(instance_id)
+        if rec is None:
+            raise DatasetError(self.manifest_path, f"no instance {instance_id!r}")
+        root = self.root / instance_id
+        if rec["status"] == "complete" and not root.is_dir():
+            raise DatasetError(root, "instance directory is missing (the manifest says it is complete)")
+        return Instance(root, instance_id, rec)
+
+    def instances(self, split: str | None = None) -> list[Instance]:
+        ids = self.instance_ids() if split is None else self.split(split)
+        return [self.instance(i) for i in ids]
+
+
+def open_dataset(root: str | os.PathLike[str]) -> Dataset:
+    return Dataset(root)
+
+
+def write_splits(root: str | os.PathLike[str], splits: dict[str, list[str]]) -> None:
+    for name, ids in splits.items():
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r}")
+        atomic_write_bytes(Path(root) / "splits" / f"{name}.lst", "".join(f"{i}\n" for i in ids).encode())
+
+
+def assign_splits(instance_ids: list[str], seed: int, fractions: tuple[float, float, float] = (0.7, 0.1, 0.2)) -> dict[str, list[str]]:
+    """Deterministic per-class split of instance ids (each class split with the given fractions;
+    every non-empty split gets at least one instance when a class has three or more)."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, list[str]] = {s: [] for s in SPLITS}
+    by_class: dict[str, list[str]] = {}
+    for iid in sorted(instance_ids):
+        by_class.setdefault(iid.split("/")[0], []).append(iid)
+    for ids in by_class.values():
+        ids = [ids[i] for i in rng.permutation(len(ids))]
+        n = len(ids)
+        n_val = max(1, round(fractions[1] * n)) if n >= 3 else 0
+        n_test = max(1, round(fractions[2] * n)) if n >= 3 else 0
+        n_train = n - n_val - n_test
+        out["train"] += ids[:n_train]
+        out["val"] += ids[n_train : n_train + n_val]
+        out["test"] += ids[n_train + n_val :]
+    return {k: sorted(v) for k, v in out.items()}
