@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The test command: sets everything up, then runs
+#   1. the Blender-side suite (datagen + add-on) with bpy 4.5 LTS,
+#   2. the same suite with bpy 5.0 (API-change coverage),
+#   3. the torch-side suite (core),
+#   4. ruff.
+# Fails if any of them fails; pytest's "no tests collected" counts as a failure.
+set -uo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+bash scripts/setup.sh || exit 1
+export PYTHONDONTWRITEBYTECODE=1
+# Two cores: one torch thread per test process keeps the suites from fighting over them.
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
+
+status=0
+run() {  # run LABEL CMD...
+  echo "=== $1"
+  shift
+  "$@"
+  local rc=$?
+  if [ $rc -ne 0 ]; then echo "=== FAILED ($rc): $*"; status=1; fi
+}
+run "Blender side, bpy 4.5" .venv/bin/python -m pytest -q tests/datagen tests/addon "$@"
+run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q tests/datagen tests/addon "$@"
+run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
+run "ruff" .venv/bin/ruff check .
+exit $status
