@@ -61,7 +61,7 @@ def test_centred_camera_has_principal_point_at_half_size() -> None:
 
 def test_auto_fit_portrait_uses_vertical_fit_with_sensor_width() -> None:
     # Portrait AUTO: the larger image side (height) spans sensor_width, not sensor_height.
-    K, W, H = cv.blender_to_K(cv.BlenderCamera(resolution_x=480, resolution_y=640, sensor_width=36))
+    K, _, _ = cv.blender_to_K(cv.BlenderCamera(resolution_x=480, resolution_y=640, sensor_width=36))
     assert K[1, 1] == pytest.approx(50 / 36 * 640)
 
 
