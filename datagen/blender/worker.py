@@ -1,0 +1,180 @@
+"""A rendering worker: ``python -m datagen.blender.worker`` (one Blender per process).
+
+The coordinator (:mod:`datagen.pipeline`) starts W of these and replaces each after a number of
+instances, because bpy is one Blender per process and leaks memory across many scenes.
+
+Protocol (one JSON object per line, every reply line prefixed with
+:data:`datagen.pipeline.PROTOCOL_PREFIX`):
+
+- the worker first sends ``{"type": "hello", "pid", "blender_version", "versions"}``;
+- each line on stdin is a job ``{"type": "job", "id", "class", "index", "seed", "out", "settings"}``;
+  the worker renders it into a temporary sibling of ``out``, renames it into place
+  (:func:`datagen.dataset.atomic_instance_dir`) and replies ``{"type": "result", "id", "record",
+  "maxrss_mb", ...}`` or ``{"type": "error", "id", "error", "traceback", ...}``;
+- end of stdin: the worker exits with 0. SIGTERM: the instance being rendered is abandoned (its
+  temporary directory removed) and the worker exits with 143.
+
+Replies go to a private duplicate of the original stdout, and file descriptor 1 is pointed at
+stderr, so everything Blender itself prints (render logs, warnings) lands on stderr instead of
+interleaving with the protocol.
+
+``run_job`` is also what the in-process path (inside Blender, see ``entry.py``) calls directly.
+Nothing here imports bpy at module import time; the renderer does, when it is first needed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+from ..dataset import atomic_instance_dir
+from ..pipeline import PROTOCOL_PREFIX
+from ..settings import RenderSettings
+
+RenderFn = Callable[..., dict[str, Any]]
+
+
+def _json_default(obj: Any) -> Any:
+    # numpy scalars and arrays in a record (the renderer's timings, counts) serialise as numbers.
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def load_render_fn() -> RenderFn:
+    """The function that renders one instance into a directory.
+
+    ``DATAGEN_RENDER_FN="package.module:function"`` substitutes another function with the same
+    signature (for debugging the pipeline without Blender); otherwise
+    :func:`datagen.blender.render.render_instance`.
+    """
+    override = os.environ.get("DATAGEN_RENDER_FN")
+    if override:
+        import importlib
+
+        module, _, name = override.partition(":")
+        return getattr(importlib.import_module(module), name)
+    from .render import render_instance
+
+    return render_instance
+
+
+def blender_version() -> str | None:
+    bpy = sys.modules.get("bpy")
+    return bpy.app.version_string if bpy is not None else None
+
+
+def maxrss_mb() -> float | None:
+    """Peak resident memory of this process so far, in MB (None where unavailable)."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - Windows
+        return None
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / (1024.0 * 1024.0) if sys.platform == "darwin" else rss / 1024.0  # bytes vs KB
+
+
+def run_job(
+    job: dict[str, Any],
+    *,
+    render: RenderFn | None = None,
+    progress: Callable[..., None] | None = None,
+) -> dict[str, Any]:
+    """Render one job atomically into ``job["out"]``; return the reply message.
+
+    Errors of the render (a shape that fails to build, a Blender error) become an ``error`` reply
+    so one bad instance does not end a long run; KeyboardInterrupt and SystemExit propagate, after
+    :func:`atomic_instance_dir` has removed the temporary directory.
+    """
+    t0 = time.perf_counter()
+    reply: dict[str, Any]
+    try:
+        fn = render or load_render_fn()
+        settings = RenderSettings.from_dict(job["settings"])
+        with atomic_instance_dir(Path(job["out"])) as tmp:
+            kwargs: dict[str, Any] = {}
+            if progress is not None:
+                kwargs["progress"] = progress
+            record = fn(job["class"], int(job["seed"]), settings, tmp, **kwargs)
+        reply = {"type": "result", "id": job["id"], "record": dict(record)}
+    except Exception as e:
+        reply = {
+            "type": "error",
+            "id": job["id"],
+            "error": f"{type(e).__name__}: {e}",
+            "traceback": traceback.format_exc(),
+        }
+    reply["wall_s"] = time.perf_counter() - t0
+    reply["maxrss_mb"] = maxrss_mb()
+    reply["blender_version"] = blender_version()
+    return reply
+
+
+def _claim_protocol_stream() -> IO[str]:
+    """A private copy of stdout for replies; fd 1 (Blender's prints) then goes to stderr."""
+    sys.stdout.flush()
+    fd = os.dup(1)
+    os.dup2(2, 1)
+    return os.fdopen(fd, "w", buffering=1, encoding="utf-8")
+
+
+def _die_with_parent() -> None:
+    """Exit when the coordinator dies, even by SIGKILL, so no orphan keeps rendering.
+
+    Linux: PR_SET_PDEATHSIG. Elsewhere the closed stdin ends the worker after its current job.
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL))  # 1 = PR_SET_PDEATHSIG
+    parent = os.environ.get("DATAGEN_COORDINATOR_PID")
+    if parent and parent.isdigit() and os.getppid() != int(parent):
+        os._exit(1)  # the coordinator died before the death signal was armed
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+def send(stream: IO[str], msg: dict[str, Any]) -> None:
+    stream.write(PROTOCOL_PREFIX + json.dumps(msg, default=_json_default) + "\n")
+    stream.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Serve jobs from stdin until it closes."""
+    proto = _claim_protocol_stream()
+    _die_with_parent()
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        render = load_render_fn()
+        import bpy  # noqa: F401  (the renderer imports it; the hello reports its version)
+    except Exception as e:
+        print(f"datagen worker: cannot load the renderer in {sys.executable}: {type(e).__name__}: {e}",
+              file=sys.stderr, flush=True)
+        return 1
+    from ..provenance import versions
+
+    send(proto, {"type": "hello", "pid": os.getpid(), "blender_version": blender_version(),
+                 "versions": versions()})
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        job = json.loads(line)
+        send(proto, run_job(job, render=render))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
