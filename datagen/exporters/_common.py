@@ -1,0 +1,145 @@
+"""Pieces every exporter shares: instance selection, the up-axis rotation, image encoding.
+
+Nothing here knows a target format; the format modules (``nerf``, ``srn``, ``onet``, ``idr``) do.
+Imports numpy and the standard library at module level; Pillow lazily, as :mod:`..dataset` does.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from ..dataset import SPLITS, Dataset, Instance, View
+
+#: The proper rotation taking the project's +Z-up world to a +Y-up one: (x, y, z) -> (x, z, -y).
+#: It is the axis change Blender's glTF/OBJ exporters apply for "+Y up, -Z forward", so a shape
+#: exported here lines up with the same shape exported from Blender. det = +1 (no mirroring).
+Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+UP_AXES = ("z", "y")
+
+
+class ExportError(ValueError):
+    """The dataset is valid but cannot be expressed in the target format (e.g. SRN needs square
+    images with one shared focal length). ``str(err)`` names the instance and the reason."""
+
+
+def up_axis_rotation(up_axis: str) -> np.ndarray:
+    """4x4 rigid transform applied to the world (cameras, points, normals, meshes) on export:
+    identity for ``"z"`` (the project's frame), :data:`Z_UP_TO_Y_UP` for ``"y"``."""
+    if up_axis not in UP_AXES:
+        raise ValueError(f"up_axis must be one of {UP_AXES}, got {up_axis!r}")
+    T = np.eye(4)
+    if up_axis == "y":
+        T[:3, :3] = Z_UP_TO_Y_UP
+    return T
+
+
+def rotated_c2w(view: View, rotation: np.ndarray) -> np.ndarray:
+    """The view's OpenCV c2w in the export world frame (``rotation @ c2w``)."""
+    return np.asarray(rotation, dtype=np.float64) @ view.c2w
+
+
+def split_lists(ds: Dataset) -> dict[str, list[str]]:
+    """Complete instance ids per dataset split, from ``splits/*.lst``.
+
+    A split whose list file is absent is empty (``Dataset.split`` would fall back to *all*
+    instances, which would put every instance in every split); without any list file every
+    complete instance counts as ``train``.
+    """
+    complete = set(ds.instance_ids())
+    files = {s: ds.root / "splits" / f"{s}.lst" for s in SPLITS}
+    if not any(p.is_file() for p in files.values()):
+        return {"train": sorted(complete), "val": [], "test": []}
+    return {
+        s: [i for i in ds.split(s) if i in complete] if files[s].is_file() else [] for s in SPLITS
+    }
+
+
+def selected_instances(ds: Dataset, split: str | None) -> list[Instance]:
+    """All complete instances (``split=None``) or the complete ones listed in ``split``."""
+    if split is None:
+        return ds.instances()
+    if split not in SPLITS:
+        raise ValueError(f"split must be None or one of {SPLITS}, got {split!r}")
+    return [ds.instance(i) for i in split_lists(ds)[split]]
+
+
+def shared_camera(views: list[View]) -> tuple[np.ndarray, int, int] | None:
+    """``(K, W, H)`` when every view of the instance has the same intrinsics and size, else None."""
+    K0, W0, H0 = views[0].K, views[0].width, views[0].height
+    for v in views[1:]:
+        if (v.width, v.height) != (W0, H0) or not np.allclose(v.K, K0, rtol=0.0, atol=1e-9):
+            return None
+    return K0, W0, H0
+
+
+def canonical_to_world(inst: Instance) -> tuple[np.ndarray, float]:
+    """``(loc (3,), scale)`` with ``world = canonical * scale + loc`` (from ``pointcloud.npz``)."""
+    pc = inst.load_pointcloud()
+    return np.asarray(pc.loc, dtype=np.float64).reshape(3), float(pc.scale)
+
+
+def png_bytes(array: np.ndarray) -> bytes:
+    """Encode (H, W) uint8/uint16, (H, W, 3) or (H, W, 4) uint8 as PNG (16-bit grey for uint16)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(array)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def write_file(path: Path, data: bytes) -> None:
+    """Plain write inside an export's temporary directory: the whole directory is renamed into
+    place at the end, so per-file atomic renames (and their fsyncs) would only cost time."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+
+
+def to_uint8(rgb: np.ndarray) -> np.ndarray:
+    """[0, 1] float image -> uint8, rounded (not truncated, which would darken by half a level)."""
+    return np.clip(np.round(np.asarray(rgb) * 255.0), 0, 255).astype(np.uint8)
+
+
+def depth_png16(inst: Instance, i: int, units_per_metre: float) -> bytes:
+    """View ``i``'s planar depth as a 16-bit PNG in integer units (1000 = millimetres for
+    nerfstudio, 10000 = SRN's 0.1 mm); background 0 stays 0. Raises :class:`ExportError` when the
+    depth exceeds the 16-bit range instead of wrapping around silently."""
+    depth = inst.load_depth(i).astype(np.float64)
+    q = np.round(depth * units_per_metre)
+    if q.max(initial=0.0) > 65535:
+        raise ExportError(
+            f"{inst.id} view {i}: depth {depth.max():.4g} m does not fit a 16-bit PNG at "
+            f"{units_per_metre:g} units per metre (max {65535 / units_per_metre:.4g} m)"
+        )
+    return png_bytes(q.astype(np.uint16))
+
+
+def copy_rgba_png(inst: Instance, i: int) -> bytes:
+    """View ``i``'s image as RGBA 8-bit PNG bytes: the original file when it already is one (byte
+    for byte), otherwise re-encoded. The image is decoded either way, so a corrupt file raises
+    :class:`DatasetError` naming it."""
+    from PIL import Image
+
+    rgba = inst.load_rgba(i)
+    src = inst.path(inst.views()[i].rgb or "")
+    with Image.open(src) as im:
+        original = im.format == "PNG" and im.mode == "RGBA"
+    return src.read_bytes() if original else png_bytes(rgba)
+
+
+def composited_rgb(rgba: np.ndarray, background: tuple[float, float, float]) -> np.ndarray:
+    """(H, W, 4) uint8 straight-alpha image composited onto ``background`` (sRGB in [0, 1]) as
+    (H, W, 3) uint8, blending in sRGB like the SRN/pixelNeRF loaders (``dataset.composite``)."""
+    from ..dataset import composite
+
+    return to_uint8(composite(rgba, background))
+
+
+def check_background(background: tuple[float, float, float]) -> tuple[float, float, float]:
+    bg = tuple(float(c) for c in background)
+    if len(bg) != 3 or not all(0.0 <= c <= 1.0 for c in bg):
+        raise ValueError(f"background must be three sRGB values in [0, 1], got {background!r}")
+    return bg  # type: ignore[return-value]
