@@ -12,15 +12,20 @@ stderr, ``error: <file or argument>: <what is wrong>``, never a traceback.
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
-from .dataset import TMP_PREFIX, DatasetError
-from .pipeline import PipelineError, RunOptions, parse_shard, plan, render_dataset, shard
+from .dataset import DatasetError
+from .pipeline import (
+    PipelineError,
+    RunOptions,
+    inside_blender,
+    parse_shard,
+    plan,
+    render_dataset,
+    shard,
+)
 from .settings import CAMERA_SAMPLERS, TEXTURES, JobSpec, RenderSettings
 
 EXPORT_FORMATS = ("nerf", "srn", "onet", "idr")
@@ -90,14 +95,21 @@ def _known_classes() -> list[str]:
 # Parser
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line plus a pointer to --help (the render usage alone is 16 lines)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n(see '{self.prog} --help')\n")
+
+
 def build_parser(prog: str = "python -m datagen") -> argparse.ArgumentParser:
     d, s = _DEFAULT_JOB, _DEFAULT_SETTINGS
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog=prog,
         description="Procedural objects and rooms rendered by Blender into posed multi-view "
         "datasets with exact ground truth (see docs/DATAGEN.md).",
     )
-    sub = parser.add_subparsers(dest="command", metavar="{render,export,preview}")
+    sub = parser.add_subparsers(dest="command", metavar="{render,export,preview}", parser_class=_Parser)
     sub.required = True
 
     r = sub.add_parser(
@@ -108,7 +120,11 @@ def build_parser(prog: str = "python -m datagen") -> argparse.ArgumentParser:
         "without changing the instances it has. Defaults give the README demo dataset.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    r.add_argument("out", metavar="OUT", type=Path, help="dataset folder (created; resumed if it exists)")
+    r.set_defaults(parser=r)  # usage errors found after parsing name the subcommand
+    r.add_argument("out", metavar="OUT", type=Path, nargs="?",
+                   help="dataset folder (created; resumed if it exists)")
+    r.add_argument("--out", dest="out_option", type=Path, default=None, metavar="OUT",
+                   help="the same as the positional OUT")
     g = r.add_argument_group("what to render")
     g.add_argument("--classes", default=",".join(d.classes),
                    help="comma-separated object classes, or 'all'")
@@ -178,8 +194,16 @@ def build_parser(prog: str = "python -m datagen") -> argparse.ArgumentParser:
                    help="nerf: transforms_{train,val,test}.json; srn: SRN's rgb/pose/intrinsics; "
                    "onet: Occupancy Networks / ConvONet / SAP; idr: IDR/DTU cameras.npz")
     e.add_argument("out", metavar="OUT", type=Path)
+    e.add_argument("--split", choices=("train", "val", "test"), default=None,
+                   help="only the instances of this split (default: every complete instance)")
+    e.add_argument("--up-axis", choices=("z", "y"), default="z",
+                   help="y rotates the world to +Y up, (x, y, z) -> (x, z, -y), as ShapeNet-era code expects")
+    e.add_argument("--overwrite", action="store_true",
+                   help="replace a non-empty OUT (only once the new export is complete)")
     e.add_argument("--option", "-o", action="append", default=[], metavar="KEY=VALUE",
-                   help="an exporter option (repeatable); values are parsed as JSON when they can be")
+                   help="a format option, repeatable; VALUE is parsed as JSON when it can be "
+                   "(nerf: depth, background, val_fraction, test_fraction; srn: depth, background; "
+                   "onet: float16, mesh, y_up; idr: background, sphere_margin)")
 
     p = sub.add_parser(
         "preview",
@@ -197,6 +221,9 @@ def build_parser(prog: str = "python -m datagen") -> argparse.ArgumentParser:
 
 
 def _job_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> JobSpec:
+    if (args.out is None) == (args.out_option is None):
+        parser.error("give the dataset folder once, as OUT or as --out OUT")
+    args.out = args.out if args.out is not None else args.out_option
     known = _known_classes()
     text = args.classes.strip()
     if text == "all":
@@ -241,8 +268,8 @@ def _job_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
                    settings=settings)
 
 
-def _cmd_render(parser: argparse.ArgumentParser, args: argparse.Namespace, in_process: bool) -> int:
-    job = _job_from_args(parser, args)
+def _cmd_render(args: argparse.Namespace, in_process: bool | None) -> int:
+    job = _job_from_args(args.parser, args)
     if args.dry_run:
         instances = plan(job)
         if args.shard:
@@ -255,7 +282,8 @@ def _cmd_render(parser: argparse.ArgumentParser, args: argparse.Namespace, in_pr
         shard=args.shard,
         restart_every=args.restart_every,
         progress="none" if args.no_progress else "auto",
-        in_process=in_process and args.workers == 1,
+        # Inside Blender the workers would be further Blenders; one worker is this process.
+        in_process=(inside_blender() if in_process is None else in_process) and args.workers == 1,
         worker_python=args.worker_python,
     )
     summary = render_dataset(args.out, job, options)
@@ -287,40 +315,24 @@ def _parse_option(text: str) -> tuple[str, Any]:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     options = dict(_parse_option(o) for o in args.option)
+    for key, value in options.items():
+        if isinstance(value, list):  # JSON arrays (a background colour) as the tuples writers expect
+            options[key] = tuple(value)
     try:
-        from .exporters import export
+        from .exporters import ExportError, export
     except ImportError as e:
         raise _CLIError(f"the exporters (datagen.exporters) are unavailable: {e}") from None
-    from .dataset import Dataset
-
-    Dataset(args.dataset)  # validate first: a clear message naming the dataset's file
-    out = Path(args.out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise _CLIError(f"{out}: already exists and is not an empty folder; choose a new OUT")
-    # Export into a temporary sibling and rename it into place, so a failed export leaves nothing.
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{out.name}-", dir=out.parent))
     try:
-        result = export(args.dataset, args.format, tmp, **options)
-        if out.exists():
-            out.rmdir()  # empty, checked above
-        os.rename(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    print(f"{args.format} export of {args.dataset} written to {out}")
-    if isinstance(result, (list, tuple)):
-        for p in result:
-            print(out / Path(p).relative_to(tmp) if _is_under(Path(p), tmp) else p)
+        # The exporter builds OUT in a temporary sibling and renames it when complete, so a failed
+        # export leaves nothing behind.
+        out = export(args.dataset, args.format, args.out, split=args.split, up_axis=args.up_axis,
+                     overwrite=args.overwrite, **options)
+    except TypeError as e:  # an option the format does not take
+        raise _CLIError(f"argument --option: {e}", code=2) from None
+    except (ExportError, FileExistsError, ValueError) as e:
+        raise _CLIError(str(e)) from None
+    print(out)
     return 0
-
-
-def _is_under(p: Path, root: Path) -> bool:
-    try:
-        p.relative_to(root)
-    except ValueError:
-        return False
-    return True
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
@@ -337,17 +349,18 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None, *, in_process: bool = False, prog: str | None = None) -> int:
+def main(argv: list[str] | None = None, *, in_process: bool | None = None, prog: str | None = None) -> int:
     """Run one command; return the exit status (never raises SystemExit).
 
-    ``in_process``: render in this process instead of worker subprocesses (set by the Blender
-    entry script, where this interpreter has bpy built in and others may not).
+    ``in_process``: with one worker, render in this process instead of a worker subprocess. None
+    (the default) decides by where we run: in-process inside a Blender executable, whose bundled
+    interpreter has bpy built in while no other interpreter may have it; subprocesses otherwise.
     """
     parser = build_parser(prog or "python -m datagen")
     try:
         args = parser.parse_args(argv)
         if args.command == "render":
-            return _cmd_render(parser, args, in_process)
+            return _cmd_render(args, in_process)
         if args.command == "export":
             return _cmd_export(args)
         return _cmd_preview(args)

@@ -330,6 +330,12 @@ def package_root() -> Path:
     return Path(__file__).resolve().parents[1]
 
 
+def inside_blender() -> bool:
+    """True inside a Blender executable (not the ``bpy`` module, whose binary_path is empty)."""
+    bpy = sys.modules.get("bpy")  # never imported here: only asked when the host already has it
+    return bool(bpy is not None and getattr(getattr(bpy, "app", None), "binary_path", ""))
+
+
 def worker_command(python: str | None = None) -> list[str]:
     """The command line of one worker process.
 
@@ -339,11 +345,9 @@ def worker_command(python: str | None = None) -> list[str]:
     Blenders running the entry script in worker mode.
     """
     pkg = Path(__file__).resolve().parent.name
-    bpy = sys.modules.get("bpy")  # never imported here: only asked when the host already has it
-    binary = getattr(getattr(bpy, "app", None), "binary_path", "") if bpy is not None else ""
-    if python is None and binary:
+    if python is None and inside_blender():
         entry = Path(__file__).resolve().parent / "blender" / "entry.py"
-        return [binary, "--background", "--factory-startup", "--python-exit-code", "1",
+        return [sys.modules["bpy"].app.binary_path, "--background", "--factory-startup", "--python-exit-code", "1",
                 "--python", str(entry), "--", "--worker"]
     return [python or sys.executable, "-m", f"{pkg}.blender.worker"]
 
@@ -435,8 +439,15 @@ class _Worker:
 # Progress
 
 
+#: The Blender add-on's job protocol (``blender_addon/jobs.py``): with this environment variable
+#: set, progress is reported as ``NS_PROGRESS <done> <total> <message>`` lines.
+PROGRESS_PROTOCOL_ENV = "NS_PROGRESS_PROTOCOL"
+PROGRESS_TAG = "NS_PROGRESS"
+
+
 class _Progress:
-    """A tqdm bar over instances on a terminal; one line per instance otherwise; or nothing."""
+    """A tqdm bar over instances on a terminal; one line per instance otherwise (the add-on's
+    protocol lines when it asks for them); or nothing."""
 
     def __init__(self, mode: str, total: int, initial: int, stream: IO[str]) -> None:
         self.mode = mode
@@ -446,6 +457,8 @@ class _Progress:
         self.views = 0
         self.t0 = time.monotonic()
         self.bar = None
+        if mode == "protocol":
+            print(f"{PROGRESS_TAG} {initial} {total} render", file=stream, flush=True)
         if mode == "bar":
             try:
                 from tqdm import tqdm
@@ -465,6 +478,9 @@ class _Progress:
         if self.bar is not None:
             self.bar.set_postfix_str(f"{self.views_per_s():.1f} views/s", refresh=False)
             self.bar.update(1)
+        elif self.mode == "protocol":
+            print(f"{PROGRESS_TAG} {self.count} {self.total} {inst_id} {status}, "
+                  f"{self.views_per_s():.1f} views/s", file=self.stream, flush=True)
         elif self.mode == "lines":
             print(f"[{self.count}/{self.total}] {inst_id} {status} ({self.views_per_s():.1f} views/s)",
                   file=self.stream, flush=True)
@@ -491,7 +507,7 @@ class RunOptions:
     workers: int = 1
     shard: tuple[int, int] | None = None  # (i, N), 1-based
     restart_every: int = 25  # instances per worker process; 0 = never restart
-    progress: str = "auto"  # "auto" (bar on a terminal, lines otherwise), "bar", "lines", "none"
+    progress: str = "auto"  # "auto" (bar on a terminal, lines otherwise), "bar", "lines", "protocol", "none"
     in_process: bool = False  # render in this process (inside Blender's own Python)
     worker_python: str | None = None  # interpreter with bpy for the workers (default: this one)
     stream: IO[str] | None = None  # where progress and warnings go (default sys.stderr)
@@ -681,7 +697,10 @@ def _run(
 
     mode = options.progress
     if mode == "auto":
-        mode = "bar" if getattr(stream, "isatty", lambda: False)() else "lines"
+        if os.environ.get(PROGRESS_PROTOCOL_ENV):
+            mode = "protocol"
+        else:
+            mode = "bar" if getattr(stream, "isatty", lambda: False)() else "lines"
     progress = _Progress(mode, len(mine), summary.skipped, stream)
     peaks: list[float] = []
     interrupted: int | None = None

@@ -1,0 +1,305 @@
+"""The render coordinator: seeds, shards, resume after kill -9 / Ctrl-C, refusals, failures.
+
+End-to-end cases drive ``python -m datagen render`` in a subprocess with the real renderer at tiny
+sizes (32 px, 2 views, 4 spp, 2000 points) and compare datasets file by file (sha256).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen import pipeline
+from datagen.dataset import Dataset, read_json
+from datagen.settings import JobSpec, RenderSettings
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ["--views", "2", "--resolution", "32", "--samples", "4", "--points", "2000",
+        "--surface-points", "2000"]
+JOB = ["--classes", "chair,mug", "--instances", "2", "--seed", "3", *TINY]
+IDS = ["chair/000000", "chair/000001", "mug/000000", "mug/000001"]
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")}
+    env["PYTHONPATH"] = str(ROOT)
+    env.update(extra)
+    return env
+
+
+def datagen(*args: str, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "datagen", *args], cwd=ROOT, env=env or _env(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def start(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "datagen", *args], cwd=ROOT, env=env or _env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def instance_files(root: Path) -> dict[str, str]:
+    """sha256 of every file inside instance directories (not manifest, splits or locks)."""
+    out = {}
+    for cls in sorted(p for p in root.iterdir() if p.is_dir() and p.name != "splits"):
+        for f in sorted(cls.rglob("*")):
+            if f.is_file():
+                out[f.relative_to(root).as_posix()] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return out
+
+
+def manifest_records(root: Path) -> dict[str, tuple]:
+    """What must not depend on how a dataset was produced: seed, status, views, file hashes."""
+    doc = read_json(root / "manifest.json")
+    return {k: (r["seed"], r["status"], r.get("views"), r.get("sha256")) for k, r in doc["instances"].items()}
+
+
+def splits(root: Path) -> dict[str, list[str]]:
+    return {s: (root / "splits" / f"{s}.lst").read_text().split() for s in ("train", "val", "test")}
+
+
+def wait_for_complete(root: Path, proc: subprocess.Popen, n: int = 1, timeout: float = 90) -> None:
+    """Wait until the manifest records ``n`` complete instances while the run is still going."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "the run ended before it could be interrupted: " + proc.stderr.read()
+        try:
+            doc = json.loads((root / "manifest.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            doc = {"instances": {}}
+        if sum(r["status"] == "complete" for r in doc["instances"].values()) >= n:
+            return
+        time.sleep(0.05)
+    raise AssertionError("no instance completed in time")
+
+
+def assert_consistent(root: Path) -> None:
+    """No half-written instance: every directory is complete and recorded, no leftovers."""
+    ds = Dataset(root)
+    doc = ds.manifest
+    dirs = sorted(f"{c.name}/{i.name}" for c in root.iterdir() if c.is_dir() and c.name != "splits"
+                  for i in c.iterdir())
+    assert not [d for d in dirs if "/.tmp-" in d], dirs
+    assert dirs == ds.instance_ids() == sorted(doc["instances"])
+    for iid in dirs:
+        rec = doc["instances"][iid]
+        files = {f.relative_to(root / iid).as_posix(): hashlib.sha256(f.read_bytes()).hexdigest()
+                 for f in (root / iid).rglob("*") if f.is_file()}
+        assert rec["sha256"] == files, iid
+    listed = [i for s in splits(root).values() for i in s]
+    assert sorted(listed) == dirs
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One uninterrupted, unsharded run of the job: what every other way must reproduce."""
+    out = tmp_path_factory.mktemp("reference") / "ds"
+    r = datagen("render", str(out), *JOB, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert_consistent(out)
+    assert sorted(read_json(out / "manifest.json")["instances"]) == IDS
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Seeds and shards (no rendering)
+
+
+def test_instance_seeds_are_pinned_and_independent_of_the_rest_of_the_job() -> None:
+    # Pinned values: changing instance_seed silently would change every dataset ever rendered.
+    assert pipeline.instance_seed(0, "chair", 0) == 46978475
+    assert pipeline.instance_seed(0, "chair", 1) == 1231700899
+    assert pipeline.instance_seed(0, "mug", 1) == 1223956556
+    assert pipeline.instance_seed(0, "room", 0) == 1936615676
+
+    small = {p.id: p.seed for p in pipeline.plan(JobSpec(classes=["mug", "chair"], instances=2, seed=5))}
+    big = {p.id: p.seed for p in pipeline.plan(JobSpec(classes=["chair", "lamp", "mug"], instances=5,
+                                                       rooms=2, seed=5))}
+    assert set(small) < set(big)
+    assert all(big[k] == v for k, v in small.items())  # adding classes/instances/rooms changes nothing
+    assert len(set(big.values())) == len(big)  # distinct instances, distinct seeds
+    assert all(0 <= s < 2**31 for s in big.values())
+    other = {p.id: p.seed for p in pipeline.plan(JobSpec(classes=["chair", "mug"], instances=2, seed=6))}
+    assert all(other[k] != v for k, v in small.items())  # the root seed matters
+    ids = [p.id for p in pipeline.plan(JobSpec(classes=["mug", "chair"], instances=2, rooms=1))]
+    assert ids == ["chair/000000", "chair/000001", "mug/000000", "mug/000001", "room/000000"]
+
+
+@pytest.mark.parametrize("n_instances", [1, 7, 24])
+def test_shards_partition_the_plan(n_instances: int) -> None:
+    everything = pipeline.plan(JobSpec(classes=["chair", "mug", "car"], instances=n_instances, rooms=2))
+    ids = [p.id for p in everything]
+    for n in (1, 2, 3, 5):
+        parts = [[p.id for p in pipeline.shard(everything, i, n)] for i in range(1, n + 1)]
+        flat = [i for part in parts for i in part]
+        assert sorted(flat) == sorted(ids) and len(flat) == len(set(flat))  # union = all, disjoint
+        sizes = [len(p) for p in parts]
+        assert max(sizes) - min(sizes) <= 1
+        # The partition depends on the job, not on the order the plan was given in.
+        shuffled = [everything[k] for k in np.random.default_rng(n).permutation(len(everything))]
+        assert [[p.id for p in pipeline.shard(shuffled, i, n)] for i in range(1, n + 1)] == parts
+
+
+@pytest.mark.parametrize("text", ["0/2", "3/2", "1/0", "a/b", "1", "1/2/3", ""])
+def test_parse_shard_rejects(text: str) -> None:
+    with pytest.raises(ValueError, match=r"i/N|1 <= i <= N"):
+        pipeline.parse_shard(text)
+    assert pipeline.parse_shard("2/3") == (2, 3)
+
+
+# ----------------------------------------------------------------------------------------------
+# In-process bookkeeping with a stand-in renderer (fast; the real renderer is exercised below)
+
+
+def _fake_render_job(fail: set[str]):
+    def run_job(job: dict) -> dict:
+        if job["id"] in fail:
+            return {"type": "error", "id": job["id"], "error": "ShapeBuildError: no solid", "traceback": "tb"}
+        out = Path(job["out"])
+        out.mkdir(parents=True)
+        (out / "cameras.json").write_text(json.dumps({"format_version": 1, "views": []}))
+        return {"type": "result", "id": job["id"], "record": {"seed": job["seed"], "status": "complete",
+                                                              "views": 3, "sha256": {}}}
+    return run_job
+
+
+def test_failed_instances_are_recorded_and_retried(tmp_path: Path) -> None:
+    job = JobSpec(classes=["chair", "mug"], instances=2, seed=1, settings=RenderSettings(views=3))
+    opts = pipeline.RunOptions(in_process=True, progress="none")
+    s = pipeline.render_dataset(tmp_path / "ds", job, opts, run_job=_fake_render_job({"mug/000001"}))
+    assert s.rendered == 3 and list(s.failed) == ["mug/000001"] and s.views == 9
+    doc = read_json(tmp_path / "ds" / "manifest.json")
+    assert doc["instances"]["mug/000001"]["status"] == "failed"
+    assert "ShapeBuildError" in doc["instances"]["mug/000001"]["error"]
+    assert "mug/000001" not in [i for lst in splits(tmp_path / "ds").values() for i in lst]
+    s = pipeline.render_dataset(tmp_path / "ds", job, opts, run_job=_fake_render_job(set()))
+    assert (s.skipped, s.rendered, s.failed) == (3, 1, {})
+    assert read_json(tmp_path / "ds" / "manifest.json")["instances"]["mug/000001"]["status"] == "complete"
+
+
+def test_refuses_a_folder_that_is_not_a_dataset(tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("mine")
+    job = JobSpec(classes=["chair"], instances=1)
+    with pytest.raises(pipeline.PipelineError, match="not a datagen dataset"):
+        pipeline.render_dataset(tmp_path, job, pipeline.RunOptions(in_process=True, progress="none"),
+                                run_job=_fake_render_job(set()))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_worker_crash_fails_that_instance_and_the_run_goes_on(tmp_path: Path) -> None:
+    # A worker that dies mid-instance (a segfault, the OOM killer) is replaced; the instance is
+    # marked failed and no half-written directory remains.
+    stub = tmp_path / "crashy.py"
+    stub.write_text(
+        "import os, json\n"
+        "def render(class_name, seed, settings, out_dir, progress=None):\n"
+        "    (out_dir / 'params.json').write_text('{}')\n"
+        "    if class_name == 'mug':\n"
+        "        os._exit(3)\n"
+        "    (out_dir / 'cameras.json').write_text(json.dumps({'format_version': 1, 'views': []}))\n"
+        "    return {'seed': seed, 'status': 'complete', 'views': 0, 'sha256': {}}\n"
+    )
+    env = _env(DATAGEN_RENDER_FN="crashy:render", PYTHONPATH=f"{ROOT}{os.pathsep}{tmp_path}")
+    r = datagen("render", str(tmp_path / "ds"), "--classes", "chair,mug", "--instances", "2",
+                "--no-progress", env=env)
+    assert r.returncode == 1, r.stderr
+    assert "2 instance(s) failed" in r.stderr and "Traceback" not in r.stderr
+    doc = read_json(tmp_path / "ds" / "manifest.json")
+    assert {k: v["status"] for k, v in doc["instances"].items()} == {
+        "chair/000000": "complete", "chair/000001": "complete", "mug/000000": "failed", "mug/000001": "failed"}
+    assert "exited with code 3" in doc["instances"]["mug/000000"]["error"]
+    assert not (tmp_path / "ds" / "mug").exists() or not any((tmp_path / "ds" / "mug").iterdir())
+
+
+# ----------------------------------------------------------------------------------------------
+# End to end with the real renderer
+
+
+def test_two_shards_in_one_folder_equal_one_run(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    # Concurrently, as on a cluster with a shared folder: the manifest lock merges their records.
+    procs = [start("render", str(out), *JOB, "--shard", f"{i}/2", "--no-progress") for i in (1, 2)]
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    assert instance_files(out) == instance_files(reference)
+    assert manifest_records(out) == manifest_records(reference)
+    assert splits(out) == splits(reference)
+    assert_consistent(out)
+    doc = read_json(out / "manifest.json")
+    assert sorted(tuple(r["shard"]) for r in doc["runs"]) == [(1, 2), (2, 2)]
+
+
+def test_kill_9_then_rerun_completes_identically(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    proc = start("render", str(out), *JOB, "--no-progress")
+    wait_for_complete(out, proc, 1)
+    proc.kill()  # SIGKILL: no cleanup at all in the coordinator
+    proc.wait(timeout=30)
+    time.sleep(0.3)  # the worker dies with its parent (PR_SET_PDEATHSIG)
+    done = [d for d in IDS if (out / d).is_dir()]
+    assert done and len(done) < len(IDS)
+    ref = instance_files(reference)
+    # What the killed run left is either complete and right, or a .tmp-* sibling to be removed.
+    for path, digest in instance_files(out).items():
+        assert "/.tmp-" in path or ref[path] == digest, path
+    r = datagen("render", str(out), *JOB, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert f"{len(IDS)}/{len(IDS)} instances complete" in r.stdout
+    assert instance_files(out) == ref
+    assert manifest_records(out) == manifest_records(reference)  # each instance once, same hashes
+    assert splits(out) == splits(reference)
+    assert_consistent(out)
+
+
+def test_ctrl_c_exits_130_and_leaves_a_consistent_dataset(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    proc = start("render", str(out), *JOB, "--no-progress")
+    wait_for_complete(out, proc, 1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert_consistent(out)
+    ref = instance_files(reference)
+    assert all(ref[p] == d for p, d in instance_files(out).items())
+    assert read_json(out / "manifest.json")["runs"][-1]["interrupted"] is True
+
+
+def test_record_lost_between_rename_and_manifest_is_rebuilt(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    shutil.copytree(reference, out)
+    doc = read_json(out / "manifest.json")
+    lost = doc["instances"].pop("mug/000001")
+    (out / "manifest.json").write_text(json.dumps(doc))
+    (out / "chair" / ".tmp-000001-leftover").mkdir()  # and a killed worker's temporary
+    r = datagen("render", str(out), *JOB, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "0 rendered now" in r.stdout
+    rebuilt = read_json(out / "manifest.json")["instances"]["mug/000001"]
+    assert rebuilt["recovered"] is True
+    assert (rebuilt["seed"], rebuilt["sha256"], rebuilt["views"]) == (lost["seed"], lost["sha256"], lost["views"])
+    assert not (out / "chair" / ".tmp-000001-leftover").exists()
+    assert_consistent(out)
+
+
+def test_different_settings_or_seed_are_refused_and_nothing_changes(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    shutil.copytree(reference, out)
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    r = datagen("render", str(out), *JOB, "--views", "3")
+    assert r.returncode == 1
+    assert "manifest.json" in r.stderr and "views: 2 in the dataset, 3 requested" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = datagen("render", str(out), *[a if a != "3" else "4" for a in JOB])  # --seed 4
+    assert r.returncode == 1 and "--seed 3" in r.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
