@@ -1,0 +1,229 @@
+"""The method registry: each reconstruction method is one module that registers a spec.
+
+A method plugs into the shared trainer and CLI by subclassing :class:`MethodSpec` and decorating
+it with ``@register_method("name")`` in a module under ``core/methods/``. Nothing else changes:
+the registry imports the modules named in :data:`METHOD_MODULES` and then every other module of
+the ``core.methods`` package, so a new file (``core/methods/convonet.py``) is found on its own.
+
+A spec says:
+
+- ``config_cls``: the method's dataclass config (model, data and extraction settings). It is
+  stored inside checkpoints as a plain dict and becomes ``--option`` flags of ``train METHOD``.
+- ``build_model(config) -> nn.Module`` and ``build_datasets(dataset, config, train)``.
+- ``training_step(model, batch) -> (loss, stats)`` (default: ``model.loss(batch)``).
+- ``validate(model, dataset, config, device) -> {metric: value}`` and which metric selects the
+  best model (``val_metric``, ``val_mode`` "max" for IoU/PSNR, "min" for losses/distances).
+- ``reconstruct(model, instance, config, options, device) -> Reconstruction``: a mesh in the
+  instance's canonical object frame, plus whatever else the method produces.
+
+This module imports neither torch nor numpy, so listing methods and building the CLI stay cheap
+until a method's own module is imported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import pkgutil
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar
+
+if TYPE_CHECKING:
+    import torch
+    import trimesh
+    from torch import nn
+
+    from datagen.dataset import Dataset, Instance
+
+#: Method modules imported first, in this order (they register themselves when imported). Every
+#: other module of ``core.methods`` is imported afterwards too, so listing a module here only
+#: fixes the order and makes an import failure of a listed module an error rather than a warning.
+METHOD_MODULES: tuple[str, ...] = ("core.methods.onet_spec",)
+
+METHODS_PACKAGE = "core.methods"
+
+VAL_MODES = ("max", "min")
+
+
+class RegistryError(ValueError):
+    """An unknown method, a clashing registration, or a config that does not fit its method."""
+
+
+@dataclass
+class NoOptions:
+    """Reconstruction options of a method that has none."""
+
+
+@dataclass
+class Reconstruction:
+    """What ``MethodSpec.reconstruct`` returns.
+
+    mesh: ``trimesh.Trimesh`` in the instance's canonical object frame (the frame of points.npz
+        and pointcloud.npz; world = canonical * scale + loc), outward normals. May be empty.
+    extras: plain JSON-able facts about the run (seconds, points evaluated, extraction method),
+        recorded in the bundle's ``bundle.json``.
+    views: optional rendered images, name -> (H, W, 3) float in [0, 1], written to ``views/``.
+    """
+
+    mesh: trimesh.Trimesh
+    extras: dict[str, Any] = field(default_factory=dict)
+    views: dict[str, Any] = field(default_factory=dict)
+
+
+class MethodSpec:
+    """Base class of a method's registration; subclass and decorate with ``register_method``."""
+
+    name: ClassVar[str] = ""
+    config_cls: ClassVar[type] = NoOptions
+    #: Reconstruction-time options (dataclass), settable with ``--option KEY=VALUE``.
+    options_cls: ClassVar[type] = NoOptions
+    val_metric: ClassVar[str] = "iou"
+    val_mode: ClassVar[str] = "max"
+    #: Fallbacks when neither TrainConfig nor the method config sets them.
+    default_lr: ClassVar[float] = 1e-4
+    default_batch_size: ClassVar[int] = 32
+
+    def build_model(self, config: Any) -> nn.Module:
+        raise NotImplementedError
+
+    def build_datasets(
+        self, dataset: Dataset, config: Any, train: Any
+    ) -> dict[str, torch.utils.data.Dataset]:
+        """``{"train": ..., "val": ...}`` ("val" may be missing: no validation then).
+
+        train: the :class:`core.trainer.TrainConfig` (seed, validation sizes). Items of the train
+        set must be addressable by ``(epoch, index)`` tuples as well as plain indices (see
+        :class:`core.data.StreamBatchSampler`), so that sampling depends only on (seed, epoch,
+        index) and resume is exact.
+        """
+        raise NotImplementedError
+
+    def training_step(
+        self, model: nn.Module, batch: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """One batch (already on the model's device) -> (scalar loss, float stats for the log)."""
+        return model.loss(batch)  # type: ignore[operator]
+
+    def validate(
+        self, model: nn.Module, dataset: torch.utils.data.Dataset, config: Any, device: torch.device
+    ) -> dict[str, float]:
+        """Validation metrics, including ``val_metric``. Must not touch global RNG state."""
+        raise NotImplementedError
+
+    def reconstruct(
+        self, model: nn.Module, instance: Instance, config: Any, options: Any, device: torch.device
+    ) -> Reconstruction:
+        raise NotImplementedError
+
+    # The trainer asks these; a method config with ``lr`` / ``batch_size`` fields wins over the
+    # class defaults, and TrainConfig values given explicitly win over both.
+    def lr(self, config: Any) -> float:
+        return float(getattr(config, "lr", self.default_lr))
+
+    def batch_size(self, config: Any) -> int:
+        return int(getattr(config, "batch_size", self.default_batch_size))
+
+
+_REGISTRY: dict[str, MethodSpec] = {}
+_IMPORT_ERRORS: dict[str, str] = {}
+_discovered = False
+
+
+def register_method(name: str) -> Callable[[type[MethodSpec]], type[MethodSpec]]:
+    """Class decorator: register a :class:`MethodSpec` subclass under ``name``."""
+
+    def decorate(cls: type[MethodSpec]) -> type[MethodSpec]:
+        if not (isinstance(cls, type) and issubclass(cls, MethodSpec)):
+            raise RegistryError(f"register_method({name!r}) needs a MethodSpec subclass, got {cls!r}")
+        if cls.val_mode not in VAL_MODES:
+            raise RegistryError(f"method {name!r}: val_mode must be one of {VAL_MODES}")
+        for attr in ("config_cls", "options_cls"):
+            if not dataclasses.is_dataclass(getattr(cls, attr)):
+                raise RegistryError(f"method {name!r}: {attr} must be a dataclass")
+        existing = _REGISTRY.get(name)
+        # Re-importing the same module (importlib.reload, pytest) re-registers the same class name.
+        if existing is not None and type(existing).__qualname__ != cls.__qualname__:
+            raise RegistryError(f"method {name!r} is already registered by {type(existing)!r}")
+        cls.name = name
+        _REGISTRY[name] = cls()
+        return cls
+
+    return decorate
+
+
+def discover() -> None:
+    """Import the method modules once (listed ones first, then the rest of ``core.methods``).
+
+    A listed module that fails to import raises; an unlisted one is recorded and reported when
+    its method is asked for, so one broken experimental module does not break the others.
+    """
+    global _discovered
+    if _discovered:
+        return
+    for module in METHOD_MODULES:
+        importlib.import_module(module)
+    package = importlib.import_module(METHODS_PACKAGE)
+    for info in pkgutil.iter_modules(package.__path__, prefix=f"{METHODS_PACKAGE}."):
+        if info.name in METHOD_MODULES:
+            continue
+        try:
+            importlib.import_module(info.name)
+        except Exception as e:  # a half-finished method module must not hide the others
+            _IMPORT_ERRORS[info.name] = f"{type(e).__name__}: {e}"
+    _discovered = True
+
+
+def available_methods() -> list[str]:
+    """Names of the registered methods, sorted."""
+    discover()
+    return sorted(_REGISTRY)
+
+
+def get_method(name: str) -> MethodSpec:
+    """The registered spec of ``name``; :class:`RegistryError` lists the known ones otherwise."""
+    discover()
+    spec = _REGISTRY.get(name)
+    if spec is None:
+        msg = f"unknown method {name!r}; available: {', '.join(sorted(_REGISTRY)) or 'none'}"
+        if _IMPORT_ERRORS:
+            msg += "; modules that failed to import: " + "; ".join(
+                f"{m} ({e})" for m, e in sorted(_IMPORT_ERRORS.items())
+            )
+        raise RegistryError(msg)
+    return spec
+
+
+# ----------------------------------------------------------------------------------------------
+# Dataclass configs <-> plain dicts (what checkpoints and bundles store)
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A dataclass config as a plain dict of JSON/pickle-safe values."""
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        raise TypeError(f"expected a dataclass instance, got {type(config).__name__}")
+    return dataclasses.asdict(config)
+
+
+def field_types(cls: type) -> dict[str, Any]:
+    """Resolved type hints of a dataclass's init fields (``from __future__ import annotations``
+    leaves them as strings)."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls) if f.init}
+
+
+def config_from_dict(cls: type, values: dict[str, Any], source: str = "config") -> Any:
+    """Rebuild a dataclass from a plain dict; unknown keys raise :class:`RegistryError` naming
+    ``source`` (a config from a newer or different method must not be half-applied). Missing keys
+    take the field defaults, so configs saved before a field was added still load."""
+    if not isinstance(values, dict):
+        raise RegistryError(f"{source}: expected a dict of settings, got {type(values).__name__}")
+    known = field_types(cls)
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise RegistryError(f"{source}: unknown settings {unknown} for {cls.__name__}")
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as e:
+        raise RegistryError(f"{source}: {e}") from None

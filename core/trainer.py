@@ -1,0 +1,469 @@
+"""One trainer for every registered method: Adam, validation with model selection, exact resume.
+
+Out directory::
+
+    checkpoint.pt       the last state (resumable), every ``checkpoint_every`` iterations and at the end
+    model_best.pt       weights at the best validation metric so far (IoU max, PSNR max, ...)
+    log.jsonl           one JSON object per logged step: iteration, loss (mean since the last
+                        line), lr, time (training seconds, all sessions), the method's stats,
+                        and val_<metric> on validation steps
+    training_curve.png  loss and validation metric against iteration
+    config.json         the train and method configs, method, dataset, versions (for people)
+
+Exact resume: batches come from :class:`core.data.StreamBatchSampler` (a function of seed and
+iteration), items from ``default_rng([seed, epoch, index])``, and the checkpoint holds model,
+optimizer and global RNG states. Validation runs under saved-and-restored RNG states, so whether
+and when it ran does not change training. A run killed after its checkpoint at iteration k and
+resumed therefore reaches bit-identical parameters to an uninterrupted run (same device, threads
+and library versions).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from core.checkpoint import (
+    BEST,
+    LAST,
+    CheckpointError,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from core.data import StreamBatchSampler, to_device
+from core.device import resolve_device
+from core.registry import MethodSpec, config_from_dict, config_to_dict, get_method
+from datagen.dataset import Dataset, atomic_write_bytes, atomic_write_json
+from datagen.provenance import versions
+
+LOG = "log.jsonl"
+CURVE = "training_curve.png"
+CONFIG = "config.json"
+
+#: Testing hook: after writing the checkpoint of this iteration, the process SIGKILLs itself
+#: (no cleanup, no flushing), the way a killed job dies.
+KILL_ENV = "NS_TEST_KILL_AFTER_CHECKPOINT"
+
+ProgressFn = Callable[[int, int, str], None]
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (a non-finite loss, an empty training split, an occupied out dir)."""
+
+
+@dataclass
+class TrainConfig:
+    """Settings of the shared trainer (the method's own settings live in its config).
+
+    iterations: optimizer steps in total (a resumed run continues to this count).
+    batch_size, lr: None takes the method config's ``batch_size`` / ``lr`` (the paper's values).
+    validate_every, checkpoint_every, log_every: in iterations; 0 disables validation/logging.
+        The last iteration always validates, logs and checkpoints.
+    seed: seeds model initialisation, the batch order and every per-item random draw.
+    device: "auto" | "cpu" | "cuda" | "cuda:N".
+    out: output directory.
+    val_points: query points per validation shape (None: all of points.npz).
+    val_instances: validate on the first K instances of the val split (None: all).
+    num_workers: DataLoader worker processes (items are deterministic either way).
+    grad_clip: clip the global gradient norm to this (None: no clipping).
+    threads: torch CPU threads (None: torch's default).
+    progress_bar: show a tqdm bar on stderr.
+    """
+
+    iterations: int = 10_000
+    batch_size: int | None = None
+    lr: float | None = None
+    validate_every: int = 1_000
+    checkpoint_every: int = 1_000
+    log_every: int = 10
+    seed: int = 0
+    device: str = "auto"
+    out: str = "out/train"
+    val_points: int | None = 100_000
+    val_instances: int | None = None
+    num_workers: int = 0
+    grad_clip: float | None = None
+    threads: int | None = None
+    progress_bar: bool = True
+
+
+#: TrainConfig fields that describe the run's environment, not the optimisation: a resumed run
+#: may change them without changing the result.
+RUNTIME_FIELDS = ("iterations", "device", "out", "num_workers", "threads", "progress_bar")
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch (CPU and CUDA), numpy's and Python's global RNGs."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+@contextlib.contextmanager
+def preserved_rng() -> Iterator[None]:
+    """Run a block without letting it move any global RNG (validation, plotting)."""
+    state = rng_state()
+    try:
+        yield
+    finally:
+        set_rng_state(state)
+
+
+def _better(value: float, best: float | None, mode: str) -> bool:
+    if not math.isfinite(value):
+        return False
+    if best is None:
+        return True
+    return value > best if mode == "max" else value < best
+
+
+class Trainer:
+    """Train one method on one dataset; see the module docstring for the out directory.
+
+    Args:
+        method: registered name or spec.
+        dataset: the training dataset (validated by its reader).
+        train: the trainer's settings. config: the method's config (its dataclass).
+        checkpoint: a loaded "last" checkpoint to continue from (see :meth:`resume`).
+        on_progress: called as (done, total, message) at every log step.
+    """
+
+    def __init__(
+        self,
+        method: str | MethodSpec,
+        dataset: Dataset,
+        train: TrainConfig,
+        config: Any,
+        *,
+        checkpoint: dict[str, Any] | None = None,
+        on_progress: ProgressFn | None = None,
+    ) -> None:
+        self.spec = get_method(method) if isinstance(method, str) else method
+        self.dataset = dataset
+        self.config = config
+        self.on_progress = on_progress
+        if train.batch_size is None:
+            train = replace(train, batch_size=self.spec.batch_size(config))
+        if train.lr is None:
+            train = replace(train, lr=self.spec.lr(config))
+        self.train_config = train
+        self.out = Path(train.out)
+        if train.threads:
+            torch.set_num_threads(train.threads)
+        self.device = resolve_device(train.device)
+
+        if checkpoint is None:
+            seed_everything(train.seed)
+        # Datasets first: they read (and check) every file, so a bad dataset fails before the
+        # out directory exists.
+        self.datasets = self.spec.build_datasets(dataset, config, train)
+        if len(self.datasets["train"]) == 0:
+            raise TrainingError(f"{dataset.root}: the train split holds no instances")
+        self.val_set = self.datasets.get("val")
+        if self.val_set is not None and len(self.val_set) == 0:
+            self.val_set = None
+        self.model = self.spec.build_model(config).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=train.lr)
+        self.iteration = 0
+        self.elapsed = 0.0
+        self.best: dict[str, Any] = {
+            "metric": self.spec.val_metric,
+            "mode": self.spec.val_mode,
+            "value": None,
+            "iteration": None,
+        }
+        self._acc: dict[str, Any] = {"n": 0, "sums": {}}
+        if checkpoint is not None:
+            self._restore(checkpoint)
+
+    # ------------------------------------------------------------------------------------------
+    # Construction from a checkpoint
+
+    @classmethod
+    def resume(
+        cls,
+        path: str | os.PathLike[str],
+        dataset: Dataset,
+        overrides: dict[str, Any] | None = None,
+        method: str | None = None,
+        on_progress: ProgressFn | None = None,
+        checkpoint: dict[str, Any] | None = None,
+    ) -> Trainer:
+        """A trainer continuing the "last" checkpoint at ``path``.
+
+        overrides: new values of :data:`RUNTIME_FIELDS` (e.g. more iterations, another device);
+        other keys are an error, because changing them mid-run would make the result depend on
+        where the run was interrupted. checkpoint: the already loaded document of ``path``.
+        """
+        doc = checkpoint if checkpoint is not None else load_checkpoint(
+            path, method=method, require_kind="last"
+        )
+        spec = get_method(doc["method"])
+        train_dict = dict(doc["train_config"])
+        for key, value in (overrides or {}).items():
+            if key not in RUNTIME_FIELDS:
+                raise CheckpointError(path, f"{key!r} cannot change when resuming (only {RUNTIME_FIELDS})")
+            train_dict[key] = value
+        train = config_from_dict(TrainConfig, train_dict, f"{path} train_config")
+        config = config_from_dict(spec.config_cls, doc["method_config"], f"{path} method_config")
+        if train.iterations < doc["iteration"]:
+            raise CheckpointError(
+                path, f"is at iteration {doc['iteration']}, beyond the {train.iterations} asked for"
+            )
+        return cls(spec, dataset, train, config, checkpoint=doc, on_progress=on_progress)
+
+    def _restore(self, doc: dict[str, Any]) -> None:
+        self.model.load_state_dict(doc["model"])
+        self.optimizer.load_state_dict(doc["optimizer"])
+        self.iteration = int(doc["iteration"])
+        self.elapsed = float(doc.get("elapsed", 0.0))
+        self.best = dict(doc["best"])
+        self._acc = {"n": int(doc["log_accumulator"]["n"]), "sums": dict(doc["log_accumulator"]["sums"])}
+        set_rng_state(doc["rng"])
+
+    # ------------------------------------------------------------------------------------------
+    # Checkpoints and logs
+
+    def state(self, kind: str = "last") -> dict[str, Any]:
+        """The checkpoint dict of the current state (see :mod:`core.checkpoint`)."""
+        doc: dict[str, Any] = {
+            "kind": kind,
+            "method": self.spec.name,
+            "iteration": self.iteration,
+            "elapsed": self.elapsed,
+            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "sampler": {
+                "kind": "stream",
+                "iteration": self.iteration,
+                "batch_size": self.train_config.batch_size,
+                "seed": self.train_config.seed,
+            },
+            "best": dict(self.best),
+            "train_config": asdict(self.train_config),
+            "method_config": config_to_dict(self.config),
+            "dataset": {"root": str(self.dataset.root.resolve()), "seed": self.dataset.seed},
+            "versions": versions(),
+            "log_accumulator": {"n": self._acc["n"], "sums": dict(self._acc["sums"])},
+        }
+        if kind == "last":
+            doc["optimizer"] = self.optimizer.state_dict()
+            doc["rng"] = rng_state()
+        return doc
+
+    def _prepare_out(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        log = self.out / LOG
+        if self.iteration == 0:
+            if (self.out / LAST).exists():
+                raise TrainingError(
+                    f"{self.out / LAST}: a run already lives here; pass --resume to continue it "
+                    "or choose another --out"
+                )
+            atomic_write_bytes(log, b"")
+        elif log.exists():
+            # A run killed after its last checkpoint logged steps it will now redo: drop them.
+            kept = [
+                line
+                for line in log.read_text().splitlines()
+                if line.strip() and json.loads(line).get("iteration", 0) <= self.iteration
+            ]
+            atomic_write_bytes(log, "".join(f"{line}\n" for line in kept).encode())
+        atomic_write_json(
+            self.out / CONFIG,
+            {
+                "method": self.spec.name,
+                "train_config": asdict(self.train_config),
+                "method_config": config_to_dict(self.config),
+                "dataset": str(self.dataset.root.resolve()),
+                "versions": versions(),
+            },
+        )
+
+    def _log(self, record: dict[str, Any]) -> None:
+        with open(self.out / LOG, "a", encoding="utf-8") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+
+    def _plot(self) -> None:
+        from core.plots import training_curve
+
+        with preserved_rng():
+            training_curve(self.out / LOG, self.out / CURVE, self.spec.val_metric)
+
+    # ------------------------------------------------------------------------------------------
+    # Validation
+
+    def validate(self) -> dict[str, float]:
+        """The method's validation metrics on the val split (empty dict without one)."""
+        if self.val_set is None:
+            return {}
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            with preserved_rng():
+                metrics = self.spec.validate(self.model, self.val_set, self.config, self.device)
+        finally:
+            self.model.train(was_training)
+        return {k: float(v) for k, v in metrics.items()}
+
+    # ------------------------------------------------------------------------------------------
+    # The loop
+
+    def fit(self) -> dict[str, Any]:
+        """Train up to ``train.iterations``; returns a summary (iterations, best, paths, speed)."""
+        tc = self.train_config
+        self._prepare_out()
+        start = self.iteration
+        total = tc.iterations
+        kill_at = os.environ.get(KILL_ENV)
+        kill_at_it = int(kill_at) if kill_at else None
+        sampler = StreamBatchSampler(
+            len(self.datasets["train"]), int(tc.batch_size or 1), tc.seed, start, total
+        )
+        # A DataLoader without its own generator draws its worker base seed from the global
+        # torch RNG, which would make a resumed run's RNG stream differ from an uninterrupted one.
+        loader = DataLoader(
+            self.datasets["train"], batch_sampler=sampler, num_workers=tc.num_workers,
+            generator=torch.Generator().manual_seed(tc.seed),
+        )
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=total, initial=start, disable=not tc.progress_bar, file=sys.stderr,
+            desc=f"train {self.spec.name}", dynamic_ncols=True,
+        )
+        session_start = time.perf_counter()
+        elapsed0 = self.elapsed
+        self.model.train()
+        try:
+            for batch in loader:
+                batch = to_device(batch, self.device)
+                loss, stats = self.spec.training_step(self.model, batch)
+                if not torch.isfinite(loss):
+                    raise TrainingError(
+                        f"the loss became {float(loss)} at iteration {self.iteration + 1}; "
+                        "lower --lr or check the dataset"
+                    )
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if tc.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
+                self.optimizer.step()
+                self.iteration += 1
+                it = self.iteration
+                self.elapsed = elapsed0 + time.perf_counter() - session_start
+                self._accumulate({"loss": float(loss.detach()), **stats})
+                bar.update(1)
+                last = it == total
+                record: dict[str, Any] | None = None
+                if (tc.log_every and it % tc.log_every == 0) or last:
+                    record = self._flush_accumulator()
+                if self.val_set is not None and ((tc.validate_every and it % tc.validate_every == 0) or last):
+                    metrics = self.validate()
+                    record = record if record is not None else self._flush_accumulator()
+                    record.update({f"val_{k}": v for k, v in metrics.items()})
+                    value = metrics.get(self.spec.val_metric)
+                    if value is not None and _better(value, self.best["value"], self.spec.val_mode):
+                        self.best.update(value=value, iteration=it)
+                        save_checkpoint(self.out / BEST, self.state("best"))
+                if record is not None:
+                    self._log(record)
+                    bar.set_postfix(loss=f"{record['loss']:.4g}")
+                    if self.on_progress is not None:
+                        self.on_progress(it, total, self._message(record))
+                if (tc.checkpoint_every and it % tc.checkpoint_every == 0) or last:
+                    save_checkpoint(self.out / LAST, self.state("last"))
+                    self._plot()
+                    if kill_at_it == it:
+                        os.kill(os.getpid(), signal.SIGKILL)
+        finally:
+            bar.close()
+        if start == total:  # nothing to do (resumed a finished run): still leave a curve
+            self._plot()
+        session = time.perf_counter() - session_start
+        return {
+            "method": self.spec.name,
+            "iterations": self.iteration,
+            "best": dict(self.best),
+            "checkpoint": str(self.out / LAST),
+            "best_checkpoint": str(self.out / BEST) if (self.out / BEST).exists() else None,
+            "seconds": session,
+            "iterations_per_second": (self.iteration - start) / session if session > 0 else 0.0,
+        }
+
+    def _accumulate(self, stats: dict[str, float]) -> None:
+        self._acc["n"] += 1
+        for k, v in stats.items():
+            self._acc["sums"][k] = self._acc["sums"].get(k, 0.0) + float(v)
+
+    def _flush_accumulator(self) -> dict[str, Any]:
+        n = max(1, self._acc["n"])
+        record = {k: v / n for k, v in self._acc["sums"].items()}
+        record.update(
+            iteration=self.iteration,
+            lr=float(self.optimizer.param_groups[0]["lr"]),
+            time=round(self.elapsed, 3),
+        )
+        self._acc = {"n": 0, "sums": {}}
+        return record
+
+    def _message(self, record: dict[str, Any]) -> str:
+        msg = f"loss {record['loss']:.4g}"
+        key = f"val_{self.spec.val_metric}"
+        if key in record:
+            msg += f" {key} {record[key]:.4g}"
+        return msg
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading a trained model
+
+
+@dataclass
+class TrainedModel:
+    """A model restored from a checkpoint, in eval mode on ``device``."""
+
+    spec: MethodSpec
+    model: torch.nn.Module
+    config: Any
+    checkpoint: dict[str, Any]
+    path: Path
+    device: torch.device
+
+
+def load_trained(
+    path: str | os.PathLike[str], device: str = "auto", method: str | None = None
+) -> TrainedModel:
+    """Load a "last" or "best" checkpoint for inference; errors name the file."""
+    path = Path(path)
+    doc = load_checkpoint(path, method=method)
+    from core.registry import RegistryError
+
+    try:
+        spec = get_method(doc["method"])
+    except RegistryError as e:
+        raise CheckpointError(path, str(e)) from None
+    config = config_from_dict(spec.config_cls, doc["method_config"], f"{path} method_config")
+    dev = resolve_device(device)
+    model = spec.build_model(config)
+    try:
+        model.load_state_dict(doc["model"])
+    except RuntimeError as e:
+        raise CheckpointError(path, f"weights do not fit the {spec.name} model ({e})") from None
+    model.to(dev).eval()
+    return TrainedModel(spec, model, config, doc, path, dev)
