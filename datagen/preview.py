@@ -258,19 +258,27 @@ def occupancy_slice(
     occupancies: np.ndarray,
     surface: np.ndarray,
     size: int = 128,
-    slab: float = 0.02,
+    slab: float | None = None,
 ) -> np.ndarray:
     """(size, size, 3) uint8: samples with |z| < slab (canonical frame) seen from +Z, x right, y up;
-    inside red, outside blue, surface points of the slab black, empty white."""
+    inside red, outside blue, surface points of the slab black, empty white; 2x2-pixel dots.
+
+    ``slab=None`` picks the half-thickness that holds about size^2 / 8 of the uniform samples
+    (0.02 for the default 100k points at 128 px), so sparse files still show a section.
+    """
     pts = np.asarray(points, dtype=np.float64)
-    ext = max(float(np.abs(pts[:, :2]).max(initial=0.5)), 1e-6)
+    ext = max(float(np.abs(pts).max(initial=0.5)), 1e-6)
+    if slab is None:
+        slab = ext * min(1.0, size * size / 8 / max(len(pts), 1))
     img = np.full((size, size, 3), 255, np.uint8)
 
     def plot(p: np.ndarray, colour: tuple[int, int, int]) -> None:
         p = p[np.abs(p[:, 2]) < slab]
-        u = np.clip(((p[:, 0] + ext) / (2 * ext) * size).astype(np.int64), 0, size - 1)
-        v = np.clip(((ext - p[:, 1]) / (2 * ext) * size).astype(np.int64), 0, size - 1)
-        img[v, u] = colour
+        u = ((p[:, 0] + ext) / (2 * ext) * (size - 1)).astype(np.int64)
+        v = ((ext - p[:, 1]) / (2 * ext) * (size - 1)).astype(np.int64)
+        for du in (0, 1):
+            for dv in (0, 1):
+                img[np.clip(v + dv, 0, size - 1), np.clip(u + du, 0, size - 1)] = colour
 
     occ = np.asarray(occupancies, dtype=bool)
     plot(pts[~occ], (120, 160, 230))

@@ -21,6 +21,7 @@ Each export also writes ``neural_scenes_export.json`` at its root: source, optio
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 from collections.abc import Callable
@@ -99,7 +100,7 @@ def export(
             },
             "split": split,
             "up_axis": up_axis,
-            "options": {k: v for k, v in options.items()},
+            "options": dict(options),
             **info,
         }
         (tmp / SIDECAR).write_text(json.dumps(sidecar, indent=2, default=str) + "\n")
@@ -107,8 +108,6 @@ def export(
 
 
 def _check_options(writer: Callable[..., Any], options: dict[str, Any]) -> None:
-    import inspect
-
     params = inspect.signature(writer).parameters
     unknown = sorted(set(options) - (set(params) - {"ds", "dest", "split", "rotation"}))
     if unknown:

@@ -222,3 +222,16 @@ def test_deterministic(dataset: ds.Dataset, tmp_path: Path) -> None:
 def test_invalid_dataset_raises(tmp_path: Path) -> None:
     with pytest.raises(ds.DatasetError, match="does not exist"):
         pv.write_preview(tmp_path / "missing")
+
+
+def test_occupancy_slice_orientation() -> None:
+    pts = np.array([[0.3, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.3], [-0.55, -0.55, 0.55]])
+    occ = np.array([True, False, True, False])
+    img = pv.occupancy_slice(pts, occ, np.zeros((0, 3)), size=64, slab=0.05)
+    red = np.argwhere((img == [220, 50, 50]).all(-1))
+    blue = np.argwhere((img == [120, 160, 230]).all(-1))
+    assert (
+        len(red) == 4 and len(blue) == 4
+    )  # one 2x2 dot each: z = 0.3 and z = 0.55 are off the slab
+    assert red[:, 1].min() > 32 and abs(red[:, 0].mean() - 32) < 2  # +x is right
+    assert blue[:, 0].max() < 32 and abs(blue[:, 1].mean() - 32) < 2  # +y is up
