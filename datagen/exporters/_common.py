@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset import SPLITS, Dataset, Instance, View
+from ..dataset import SPLITS, Dataset, Instance, View, composite
 
 #: The proper rotation taking the project's +Z-up world to a +Y-up one: (x, y, z) -> (x, z, -y).
 #: It is the axis change Blender's glTF/OBJ exporters apply for "+Y up, -Z forward", so a shape
@@ -133,8 +133,6 @@ def copy_rgba_png(inst: Instance, i: int) -> bytes:
 def composited_rgb(rgba: np.ndarray, background: tuple[float, float, float]) -> np.ndarray:
     """(H, W, 4) uint8 straight-alpha image composited onto ``background`` (sRGB in [0, 1]) as
     (H, W, 3) uint8, blending in sRGB like the SRN/pixelNeRF loaders (``dataset.composite``)."""
-    from ..dataset import composite
-
     return to_uint8(composite(rgba, background))
 
 
