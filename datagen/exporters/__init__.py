@@ -51,7 +51,7 @@ def _check_out(out: Path, root: Path, overwrite: bool) -> None:
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise FileExistsError(f"{out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out}: directory is not empty (pass overwrite=True to replace it)")
+        raise FileExistsError(f"{out}: directory is not empty (overwrite=True, or --overwrite, replaces it)")
 
 
 def export(
