@@ -213,6 +213,10 @@ def build_parser(prog: str = "python -m datagen") -> argparse.ArgumentParser:
     p.add_argument("dataset", metavar="DATASET", type=Path)
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="output folder (default: DATASET/preview)")
+    p.add_argument("--instances", type=_int_at_least(1), default=8, metavar="N",
+                   help="at most N instances (round-robin over the classes)")
+    p.add_argument("--views", type=_int_at_least(1), default=6, metavar="N",
+                   help="at most N views per instance on the contact sheet")
     return parser
 
 
@@ -340,11 +344,7 @@ def _cmd_preview(args: argparse.Namespace) -> int:
         from .preview import write_preview
     except ImportError as e:
         raise _CLIError(f"the preview writer (datagen.preview) is unavailable: {e}") from None
-    from .dataset import Dataset
-
-    Dataset(args.dataset)
-    out = args.out if args.out is not None else Path(args.dataset) / "preview"
-    for p in write_preview(args.dataset, out):
+    for p in write_preview(args.dataset, args.out, max_instances=args.instances, max_views=args.views):
         print(p)
     return 0
 

@@ -176,21 +176,26 @@ def count_views(record: dict[str, Any]) -> int:
     return len(views) if isinstance(views, list) else int(views or 0)
 
 
+def directory_sha256(inst_dir: Path) -> dict[str, str]:
+    """sha256 of every file under ``inst_dir``, keyed by its relative path with forward slashes
+    (the keys the renderer uses: ``"params.json"``, ``"rgb/000000.png"``, ...)."""
+    return {
+        p.relative_to(inst_dir).as_posix(): sha256_file(p)
+        for p in sorted(inst_dir.rglob("*"))
+        if p.is_file()
+    }
+
+
 def record_from_directory(inst_dir: Path, seed: int) -> dict[str, Any]:
     """A manifest record rebuilt from a complete instance directory.
 
     Used when the coordinator died after the worker's atomic rename but before the manifest write:
     the directory is complete by construction, so hashing its files gives the same ``sha256``
-    block the renderer reported (every file, keyed by its path relative to the instance, with
-    forward slashes). Timings are lost; ``recovered`` says so.
+    block the worker reported (:func:`directory_sha256`). Timings are lost; ``recovered`` says so.
     """
     views = read_cameras(inst_dir / CAMERAS)
-    sha = {
-        p.relative_to(inst_dir).as_posix(): sha256_file(p)
-        for p in sorted(inst_dir.rglob("*"))
-        if p.is_file()
-    }
-    return {"seed": int(seed), "status": "complete", "views": len(views), "sha256": sha, "recovered": True}
+    return {"seed": int(seed), "status": "complete", "views": len(views),
+            "sha256": directory_sha256(inst_dir), "recovered": True}
 
 
 def _json_normal(obj: Any) -> Any:
@@ -455,6 +460,7 @@ class _Progress:
         self.count = initial
         self.stream = stream
         self.views = 0
+        self._live: dict[str, int] = {}
         self.t0 = time.monotonic()
         self.bar = None
         if mode == "protocol":
@@ -472,9 +478,16 @@ class _Progress:
         dt = time.monotonic() - self.t0
         return self.views / dt if dt > 0 else 0.0
 
+    def view_done(self, inst_id: str) -> None:
+        """One more view of an instance in flight (so views/s moves between instances)."""
+        self._live[inst_id] = self._live.get(inst_id, 0) + 1
+        self.views += 1
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{self.views_per_s():.1f} views/s")
+
     def advance(self, inst_id: str, status: str, views: int) -> None:
         self.count += 1
-        self.views += views
+        self.views += max(0, views - self._live.pop(inst_id, 0))
         if self.bar is not None:
             self.bar.set_postfix_str(f"{self.views_per_s():.1f} views/s", refresh=False)
             self.bar.update(1)
@@ -617,12 +630,12 @@ def render_dataset(
     job: JobSpec,
     options: RunOptions | None = None,
     *,
-    run_job: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+    run_job: Callable[..., dict[str, Any]] | None = None,
 ) -> RunSummary:
     """Render (or resume) ``job`` into the dataset folder ``out``; see the module docstring.
 
-    ``run_job`` replaces the in-process renderer (``datagen.blender.worker.run_job``) when
-    ``options.in_process`` is set. Raises :class:`PipelineError` / :class:`DatasetError` for
+    ``run_job(job_message, progress=callback)`` replaces the in-process renderer
+    (``datagen.blender.worker.run_job``) when ``options.in_process`` is set. Raises :class:`PipelineError` / :class:`DatasetError` for
     expected problems (with nothing written), and returns a :class:`RunSummary` otherwise, also
     when interrupted (``summary.interrupted``).
     """
@@ -668,12 +681,13 @@ def _run(
     warnings: list[str],
     owns_folder: bool,
     t0: float,
-    run_job: Callable[[dict[str, Any]], dict[str, Any]] | None,
+    run_job: Callable[..., dict[str, Any]] | None,
 ) -> RunSummary:
     summary = RunSummary(out=out, planned=len(mine), warnings=list(warnings))
     for w in warnings:
         print(f"warning: {w}", file=stream)
-    classes = sorted({p.class_name for p in mine} | set(existing["classes"] if existing else []))
+    # The job's classes, not just this shard's, so every shard records the same list.
+    classes = sorted({p.class_name for p in plan(job)} | set(existing["classes"] if existing else []))
     base = existing or new_manifest(
         seed=job.seed,
         settings=job.settings.to_dict(),
@@ -815,12 +829,12 @@ def _render_in_process(
     summary: RunSummary,
     progress: _Progress,
     peaks: list[float],
-    run_job: Callable[[dict[str, Any]], dict[str, Any]] | None,
+    run_job: Callable[..., dict[str, Any]] | None,
 ) -> None:
     if run_job is None:
         from .blender.worker import run_job
     for inst in todo:
-        msg = run_job(_job_message(inst, out, job.settings))
+        msg = run_job(_job_message(inst, out, job.settings), progress=lambda done, total, i=inst.id: progress.view_done(i))
         _handle_result(inst, msg, store, summary, progress, peaks)
 
 
@@ -885,8 +899,13 @@ def _render_with_workers(
                     with store.locked() as doc:
                         doc["blender_version"] = doc.get("blender_version") or summary.blender_version
                 continue
-            if kind not in ("result", "error") or w.job is None or msg.get("id") != w.job.id:
-                continue  # progress chatter or a stray message
+            if w.job is None or msg.get("id") != w.job.id:
+                continue  # a stray message
+            if kind == "progress":
+                progress.view_done(w.job.id)
+                continue
+            if kind not in ("result", "error"):
+                continue
             inst, w.job = w.job, None
             w.done += 1
             _handle_result(inst, msg, store, summary, progress, peaks)

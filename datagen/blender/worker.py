@@ -9,8 +9,10 @@ Protocol (one JSON object per line, every reply line prefixed with
 - the worker first sends ``{"type": "hello", "pid", "blender_version", "versions"}``;
 - each line on stdin is a job ``{"type": "job", "id", "class", "index", "seed", "out", "settings"}``;
   the worker renders it into a temporary sibling of ``out``, renames it into place
-  (:func:`datagen.dataset.atomic_instance_dir`) and replies ``{"type": "result", "id", "record",
-  "maxrss_mb", ...}`` or ``{"type": "error", "id", "error", "traceback", ...}``;
+  (:func:`datagen.dataset.atomic_instance_dir`), sending ``{"type": "progress", "id", "done",
+  "total"}`` after each view, and replies ``{"type": "result", "id", "record", "maxrss_mb", ...}``
+  (``record["sha256"]`` covers every file of the instance) or ``{"type": "error", "id", "error",
+  "traceback", ...}``;
 - end of stdin: the worker exits with 0. SIGTERM: the instance being rendered is abandoned (its
   temporary directory removed) and the worker exits with 143.
 
@@ -37,7 +39,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from ..dataset import atomic_instance_dir
-from ..pipeline import PROTOCOL_PREFIX
+from ..pipeline import PROTOCOL_PREFIX, directory_sha256
 from ..settings import RenderSettings
 
 RenderFn = Callable[..., dict[str, Any]]
@@ -106,8 +108,12 @@ def run_job(
             kwargs: dict[str, Any] = {}
             if progress is not None:
                 kwargs["progress"] = progress
-            record = fn(job["class"], int(job["seed"]), settings, tmp, **kwargs)
-        reply = {"type": "result", "id": job["id"], "record": dict(record)}
+            record = dict(fn(job["class"], int(job["seed"]), settings, tmp, **kwargs))
+            # The manifest hashes every file (images too), keyed like the renderer's own block:
+            # a full integrity check, and exactly what the coordinator recomputes when it
+            # rebuilds a record from a directory (datagen.pipeline.record_from_directory).
+            record["sha256"] = {**record.get("sha256", {}), **directory_sha256(tmp)}
+        reply = {"type": "result", "id": job["id"], "record": record}
     except Exception as e:
         reply = {
             "type": "error",
@@ -172,7 +178,11 @@ def main(argv: list[str] | None = None) -> int:
         if not line.strip():
             continue
         job = json.loads(line)
-        send(proto, run_job(job, render=render))
+
+        def progress(done: int, total: int, _id: str = job["id"]) -> None:
+            send(proto, {"type": "progress", "id": _id, "done": int(done), "total": int(total)})
+
+        send(proto, run_job(job, render=render, progress=progress))
     return 0
 
 

@@ -50,7 +50,7 @@ def start(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
 def instance_files(root: Path) -> dict[str, str]:
     """sha256 of every file inside instance directories (not manifest, splits or locks)."""
     out = {}
-    for cls in sorted(p for p in root.iterdir() if p.is_dir() and p.name != "splits"):
+    for cls in sorted(p for p in root.iterdir() if p.is_dir() and p.name not in ("splits", "preview")):
         for f in sorted(cls.rglob("*")):
             if f.is_file():
                 out[f.relative_to(root).as_posix()] = hashlib.sha256(f.read_bytes()).hexdigest()
@@ -86,7 +86,7 @@ def assert_consistent(root: Path) -> None:
     """No half-written instance: every directory is complete and recorded, no leftovers."""
     ds = Dataset(root)
     doc = ds.manifest
-    dirs = sorted(f"{c.name}/{i.name}" for c in root.iterdir() if c.is_dir() and c.name != "splits"
+    dirs = sorted(f"{c.name}/{i.name}" for c in root.iterdir() if c.is_dir() and c.name not in ("splits", "preview")
                   for i in c.iterdir())
     assert not [d for d in dirs if "/.tmp-" in d], dirs
     assert dirs == ds.instance_ids() == sorted(doc["instances"])
@@ -161,7 +161,7 @@ def test_parse_shard_rejects(text: str) -> None:
 
 
 def _fake_render_job(fail: set[str]):
-    def run_job(job: dict) -> dict:
+    def run_job(job: dict, progress=None) -> dict:
         if job["id"] in fail:
             return {"type": "error", "id": job["id"], "error": "ShapeBuildError: no solid", "traceback": "tb"}
         out = Path(job["out"])
@@ -236,6 +236,7 @@ def test_two_shards_in_one_folder_equal_one_run(reference: Path, tmp_path: Path)
     assert splits(out) == splits(reference)
     assert_consistent(out)
     doc = read_json(out / "manifest.json")
+    assert doc["classes"] == read_json(reference / "manifest.json")["classes"] == ["chair", "mug"]
     assert sorted(tuple(r["shard"]) for r in doc["runs"]) == [(1, 2), (2, 2)]
 
 
