@@ -1,0 +1,1 @@
+"""Reconstruction methods: one module per method, each a dataclass config plus a torch model."""
