@@ -285,7 +285,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         if not ckpt.exists():
             raise CheckpointError(ckpt, "nothing to resume (no checkpoint here)")
         doc = load_checkpoint(ckpt, method=spec.name, require_kind="last")
-        fixed = sorted(set(train_opts) - set(RUNTIME_FIELDS)) + sorted(method_opts)
+        # Re-running the original command with --resume is fine; changing a setting is not.
+        saved_train, saved_method = doc["train_config"], doc["method_config"]
+        fixed = sorted(k for k, v in train_opts.items()
+                       if k not in RUNTIME_FIELDS and saved_train.get(k) != v)
+        fixed += sorted(k for k, v in method_opts.items() if saved_method.get(k) != v)
+        train_opts = {k: v for k, v in train_opts.items() if k in RUNTIME_FIELDS}
         if fixed:
             raise CLIError(
                 f"{ckpt}: --resume continues the saved configs; cannot change {', '.join(fixed)} "

@@ -356,7 +356,7 @@ class Trainer:
                 loss, stats = self.spec.training_step(self.model, batch)
                 if not torch.isfinite(loss):
                     raise TrainingError(
-                        f"the loss became {float(loss)} at iteration {self.iteration + 1}; "
+                        f"the loss became {float(loss.detach())} at iteration {self.iteration + 1}; "
                         "lower --lr or check the dataset"
                     )
                 self.optimizer.zero_grad(set_to_none=True)

@@ -171,7 +171,7 @@ def make_synthetic_dataset(
     root: Path,
     instances: tuple[InstanceSpec, ...] | list[InstanceSpec] = DEFAULT_INSTANCES,
     n_points: int = 4096,
-    n_surface: int = 4096,
+    n_surface: int = 20_000,
     n_views: int = 6,
     image_size: int = 48,
 ) -> ds.Dataset:
@@ -213,6 +213,19 @@ def copy_dataset(synthetic_dataset: Path, tmp_path: Path) -> Callable[[], Path]:
 def make_dataset() -> Callable[..., ds.Dataset]:
     """The dataset builder itself, for tests that need other instances or sizes."""
     return make_synthetic_dataset
+
+
+@pytest.fixture()
+def synth():
+    """This module's helpers (Shape, InstanceSpec, colour_field, ring_views, render_view,
+    make_synthetic_dataset), since pytest's importlib mode cannot import a conftest by name."""
+    import types
+
+    return types.SimpleNamespace(
+        Shape=Shape, InstanceSpec=InstanceSpec, colour_field=colour_field, ring_views=ring_views,
+        render_view=render_view, make_synthetic_dataset=make_synthetic_dataset,
+        DEFAULT_INSTANCES=DEFAULT_INSTANCES, TINY_ONET=dict(TINY_ONET),
+    )
 
 
 #: A tiny ONet (a few thousand parameters) for fast trainer and CLI tests.
