@@ -330,6 +330,7 @@ class Renderer:
         self._tmp = Path(tempfile.mkdtemp(prefix="ns-render-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
         self._intrinsics: tuple[Any, ...] | None = None
         self._samples = 16
+        self._denoise = False
 
     # -- scene content ------------------------------------------------------------------------
 
@@ -353,6 +354,7 @@ class Renderer:
         sc.configure_cycles(self.scene, settings, self.threads)
         self.scene.cycles.filter_width = IMAGE_FILTER_WIDTH
         self._samples = settings.samples
+        self._denoise = settings.denoise
         material_params = shape.params.get("material") or DEFAULT_MATERIAL
         texture = resolve_texture(material_params, settings.texture)
         space = (shape.loc, shape.scale) if shape.is_room else None
@@ -396,10 +398,14 @@ class Renderer:
         # Only samples and filter width change between the two passes: anything else (passes,
         # materials, denoising) would make Cycles resync the scene and lose persistent data.
         cy.samples, cy.filter_width = self._samples, IMAGE_FILTER_WIDTH
+        if self._denoise:
+            cy.use_denoising = True
         image = split_passes(self._render_to(self._tmp / "image.exr"))
         gt = None
         if self.exact_gt:
             cy.samples, cy.filter_width = GT_SAMPLES, GT_FILTER_WIDTH
+            if self._denoise:
+                cy.use_denoising = False
             gt = split_passes(self._render_to(self._tmp / "gt.exr"))
         return image, gt, time.perf_counter() - t0
 

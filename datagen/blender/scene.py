@@ -23,6 +23,7 @@ ground-truth mesh.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -192,7 +193,8 @@ class Lighting:
     world_strength: float = 0.25
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Plain JSON types (lists, not tuples), as params.json stores and reads it back."""
+        return json.loads(json.dumps(asdict(self)))
 
 
 def default_lighting() -> Lighting:

@@ -290,3 +290,24 @@ def test_exr_split_and_srgb_helpers(tmp_path) -> None:
     np.testing.assert_array_equal(R.clean_depth(z), [[1.5, 0], [0, 0]])
     n = R.clean_normal(np.array([[[0, 0, 2.0], [1, 1, 1]]]), np.array([[True, False]]))
     np.testing.assert_allclose(n, [[[0, 0, 1], [0, 0, 0]]])
+
+
+def test_lights_denoise_and_progress(renderer, tmp_path) -> None:
+    """Fixed lights without randomize_lights, seeded random ones with it; OIDN denoising runs;
+    progress is reported once per view."""
+    params, mesh = _sphere()
+    calls = []
+    lighting = {}
+    for seed in (1, 2):
+        for rand in (False, True):
+            settings = RenderSettings(views=2, resolution=32, samples=4, randomize_lights=rand, denoise=(seed == 1 and rand),
+                                      n_points=100, n_surface=100)
+            out = tmp_path / f"l{seed}{rand}"
+            renderer.render_instance("sphere", seed, settings, out, mesh=mesh, params=params,
+                                     progress=lambda done, total: calls.append((done, total)))
+            lighting[seed, rand] = _instance(out).params()["render"]["lighting"]
+            assert _instance(out).load_rgba(0)[..., 3].max() == 255
+    assert lighting[1, False] == lighting[2, False] == S.default_lighting().to_dict()
+    assert lighting[1, True] != lighting[2, True]
+    assert lighting[1, True] == S.sample_lighting(np.random.default_rng([1, R.STREAM_LIGHTS])).to_dict()
+    assert calls == [(1, 2), (2, 2)] * 4
