@@ -12,6 +12,7 @@ stderr, ``error: <file or argument>: <what is wrong>``, never a traceback.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ from .pipeline import (
 from .settings import CAMERA_SAMPLERS, TEXTURES, JobSpec, RenderSettings
 
 EXPORT_FORMATS = ("nerf", "srn", "onet", "idr")
-DEFAULT_RESTART_EVERY = 25
+DEFAULT_RESTART_EVERY = 50
 
 _DEFAULT_JOB = JobSpec()
 _DEFAULT_SETTINGS = RenderSettings()
@@ -243,6 +244,8 @@ def _job_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         lo, hi = getattr(args, name)
         if lo > hi:
             parser.error(f"argument --{name}: MIN {lo} is larger than MAX {hi}")
+    if args.worker_python is not None and shutil.which(args.worker_python) is None:
+        parser.error(f"argument --worker-python: {args.worker_python} is not an executable")
     if args.instances == 0 and args.rooms == 0:
         parser.error("argument --instances: nothing to render (--instances and --rooms are both 0)")
     try:

@@ -268,6 +268,7 @@ class ManifestStore:
         self.path = root / MANIFEST
         self.doc = base
         self.check = check  # raises if a re-read manifest no longer matches this run's job
+        self.classes: set[str] = set()  # merged into "classes" on every write
         self._lock = _FileLock(root / MANIFEST_LOCK)
         self._stat: tuple[int, int, int] | None = None
 
@@ -290,6 +291,7 @@ class ManifestStore:
                 if self.check is not None:
                     self.check(fresh)
                 self.doc = fresh
+            self.doc["classes"] = sorted(set(self.doc["classes"]) | self.classes)
             yield self.doc
             atomic_write_json(self.path, self.doc)
             self._stat = self._current_stat()
@@ -396,7 +398,8 @@ class _Worker:
         )
         self._err_thread = threading.Thread(target=self._read_stderr, daemon=True)
         self._err_thread.start()
-        threading.Thread(target=self._read_stdout, daemon=True).start()
+        self.out_thread = threading.Thread(target=self._read_stdout, daemon=True)
+        self.out_thread.start()
 
     def _read_stdout(self) -> None:
         assert self.proc.stdout is not None
@@ -432,9 +435,14 @@ class _Worker:
             assert self.proc.stdin is not None
             self.proc.stdin.close()
 
-    def signal(self, sig: int) -> None:
+    def terminate(self) -> None:
+        """SIGTERM: the worker abandons its instance (its temporary directory is removed)."""
         with contextlib.suppress(ProcessLookupError, OSError):
-            self.proc.send_signal(sig)
+            self.proc.terminate()
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError, OSError):
+            self.proc.kill()
 
     def tail_text(self, n: int = 12) -> str:
         return "\n".join(list(self.tail)[-n:])
@@ -519,7 +527,7 @@ class RunOptions:
 
     workers: int = 1
     shard: tuple[int, int] | None = None  # (i, N), 1-based
-    restart_every: int = 25  # instances per worker process; 0 = never restart
+    restart_every: int = 50  # instances per worker process; 0 = never restart
     progress: str = "auto"  # "auto" (bar on a terminal, lines otherwise), "bar", "lines", "protocol", "none"
     in_process: bool = False  # render in this process (inside Blender's own Python)
     worker_python: str | None = None  # interpreter with bpy for the workers (default: this one)
@@ -537,6 +545,7 @@ class RunSummary:
     failed: dict[str, str] = field(default_factory=dict)  # id -> one-line error
     wall_s: float = 0.0
     peak_worker_rss_mb: float | None = None
+    worker_starts: int = 0  # worker processes started (periodic restarts and crashes included)
     blender_version: str | None = None
     interrupted: int | None = None  # the signal number when stopped by SIGINT / SIGTERM
     warnings: list[str] = field(default_factory=list)
@@ -649,6 +658,7 @@ def render_dataset(
     mine = shard(everything, *options.shard) if options.shard else everything
     existing, warnings = _open_existing(out, job)
 
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     run_lock = _FileLock(out / RUN_LOCK)
     shard_lock: _FileLock | None = None
@@ -669,6 +679,20 @@ def render_dataset(
         if shard_lock is not None:
             shard_lock.release()
         run_lock.release()
+        # Only an unsharded run held the folder alone; a shard leaves the (hidden) lock files,
+        # which a concurrent shard may be holding.
+        if options.shard is None and not (out / MANIFEST).exists():
+            _remove_empty_dataset(out, created)
+
+
+def _remove_empty_dataset(out: Path, created: bool) -> None:
+    """Remove what a run that never got going left: lock files, and the folder if it made it."""
+    for p in out.iterdir():
+        if _is_dataset_leftover(p) and p.is_file():
+            p.unlink(missing_ok=True)
+    if created:
+        with contextlib.suppress(OSError):
+            out.rmdir()  # only if empty
 
 
 def _run(
@@ -704,10 +728,13 @@ def _run(
     todo, recovered = _reconcile(out, mine, store)
     summary.skipped = len(mine) - len(todo)
     summary.recovered = len(recovered)
-    with store.locked() as doc:
-        doc["classes"] = sorted(set(doc["classes"]) | set(classes))
-        doc["instances"].update(recovered)
-        summary.blender_version = doc.get("blender_version")
+    store.classes = set(classes)
+    if existing is not None:
+        with store.locked() as doc:
+            doc["instances"].update(recovered)
+            summary.blender_version = doc.get("blender_version")
+    # A new dataset's manifest is first written once a worker is up (its hello names the
+    # Blender version), so a run that cannot start leaves no dataset behind.
 
     mode = options.progress
     if mode == "auto":
@@ -745,13 +772,15 @@ def _run(
                 peaks.append(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0)
             summary.peak_worker_rss_mb = max(peaks) if peaks and max(peaks) > 0 else None
             summary.interrupted = interrupted
-            with store.locked() as doc:
-                doc["instances"].update(late)
-                if summary.blender_version and not doc.get("blender_version"):
-                    doc["blender_version"] = summary.blender_version
-                doc.setdefault("runs", []).append(_run_entry(options, summary))
-                complete = sorted(i for i, r in doc["instances"].items() if r.get("status") == "complete")
-                write_splits(out, assign_splits(complete, job.seed))
+            # A new dataset where nothing was rendered or started stays unwritten.
+            if existing is not None or late or store.path.exists():
+                with store.locked() as doc:
+                    doc["instances"].update(late)
+                    if summary.blender_version and not doc.get("blender_version"):
+                        doc["blender_version"] = summary.blender_version
+                    doc.setdefault("runs", []).append(_run_entry(options, summary))
+                    complete = sorted(i for i, r in doc["instances"].items() if r.get("status") == "complete")
+                    write_splits(out, assign_splits(complete, job.seed))
         finally:
             _restore_signal_handlers(old_handlers)
     return summary
@@ -762,6 +791,7 @@ def _run_entry(options: RunOptions, summary: RunSummary) -> dict[str, Any]:
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "shard": list(options.shard) if options.shard else None,
         "workers": 1 if options.in_process else options.workers,
+        "worker_starts": summary.worker_starts,
         "in_process": options.in_process,
         "rendered": summary.rendered,
         "failed": sorted(summary.failed),
@@ -831,10 +861,15 @@ def _render_in_process(
     peaks: list[float],
     run_job: Callable[..., dict[str, Any]] | None,
 ) -> None:
+    quiet: Callable[[], contextlib.AbstractContextManager[None]] = contextlib.nullcontext
     if run_job is None:
-        from .blender.worker import run_job
+        from .blender.worker import blender_stdout_silenced, run_job
+
+        quiet = blender_stdout_silenced
     for inst in todo:
-        msg = run_job(_job_message(inst, out, job.settings), progress=lambda done, total, i=inst.id: progress.view_done(i))
+        with quiet():
+            msg = run_job(_job_message(inst, out, job.settings),
+                          progress=lambda done, total, i=inst.id: progress.view_done(i))
         _handle_result(inst, msg, store, summary, progress, peaks)
 
 
@@ -860,6 +895,7 @@ def _render_with_workers(
         nonlocal next_slot
         workers.append(_Worker(next_slot, cmd, env, events))
         next_slot += 1
+        summary.worker_starts += 1
 
     try:
         for _ in range(n_slots):
@@ -934,14 +970,16 @@ def _stop_workers(
     for w in workers:
         w.retire()
         if w.job is not None:
-            w.signal(signal.SIGTERM)  # its render is abandoned; atomic_instance_dir cleans up
+            w.terminate()  # its render is abandoned; atomic_instance_dir cleans up
     deadline = time.monotonic() + STOP_GRACE_S
     for w in workers:
         try:
             w.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            w.signal(signal.SIGKILL)
+            w.kill()
             w.proc.wait()
+    for w in workers:
+        w.out_thread.join(timeout=2.0)  # it may still be passing on the worker's last reply
     # Results that arrived while we were stopping: those instances are complete, record them.
     while True:
         try:

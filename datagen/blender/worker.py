@@ -34,7 +34,7 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -125,6 +125,27 @@ def run_job(
     reply["maxrss_mb"] = maxrss_mb()
     reply["blender_version"] = blender_version()
     return reply
+
+
+@contextlib.contextmanager
+def blender_stdout_silenced() -> Iterator[None]:
+    """Point file descriptor 1 at the null device for the duration.
+
+    For in-process rendering: Blender prints dozens of ``Fra:1 Mem:...`` lines per render to the
+    C-level stdout, which would bury the progress lines and the summary. Its warnings and errors
+    go to stderr and still show.
+    """
+    sys.stdout.flush()
+    saved = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
 
 
 def _claim_protocol_stream() -> IO[str]:

@@ -186,6 +186,22 @@ def test_failed_instances_are_recorded_and_retried(tmp_path: Path) -> None:
     assert read_json(tmp_path / "ds" / "manifest.json")["instances"]["mug/000001"]["status"] == "complete"
 
 
+def test_progress_protocol_for_the_blender_addon(tmp_path: Path, monkeypatch) -> None:
+    # The add-on's job runner sets NS_PROGRESS_PROTOCOL and parses "NS_PROGRESS done total msg".
+    import io
+    import re
+
+    monkeypatch.setenv("NS_PROGRESS_PROTOCOL", "1")
+    stream = io.StringIO()
+    job = JobSpec(classes=["chair"], instances=2, settings=RenderSettings(views=3))
+    pipeline.render_dataset(tmp_path / "ds", job, pipeline.RunOptions(in_process=True, stream=stream),
+                            run_job=_fake_render_job(set()))
+    lines = stream.getvalue().splitlines()
+    assert lines[0] == "NS_PROGRESS 0 2 render"
+    assert re.fullmatch(r"NS_PROGRESS 1 2 chair/000000 complete, [\d.]+ views/s", lines[1])
+    assert lines[2].startswith("NS_PROGRESS 2 2 chair/000001 complete")
+
+
 def test_refuses_a_folder_that_is_not_a_dataset(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("mine")
     job = JobSpec(classes=["chair"], instances=1)
@@ -220,6 +236,18 @@ def test_worker_crash_fails_that_instance_and_the_run_goes_on(tmp_path: Path) ->
     assert not (tmp_path / "ds" / "mug").exists() or not any((tmp_path / "ds" / "mug").iterdir())
 
 
+def test_a_worker_that_cannot_start_leaves_nothing(tmp_path: Path) -> None:
+    bad = tmp_path / "python-without-bpy"
+    bad.write_text("#!/bin/sh\necho 'no bpy here' >&2\nexit 3\n")
+    bad.chmod(0o755)
+    r = datagen("render", str(tmp_path / "ds"), "--classes", "mug", "--instances", "1",
+                "--worker-python", str(bad), "--no-progress")
+    assert r.returncode == 1
+    assert "worker failed to start" in r.stderr and "exit code 3" in r.stderr and "no bpy here" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "ds").exists()
+
+
 # ----------------------------------------------------------------------------------------------
 # End to end with the real renderer
 
@@ -227,7 +255,10 @@ def test_worker_crash_fails_that_instance_and_the_run_goes_on(tmp_path: Path) ->
 def test_two_shards_in_one_folder_equal_one_run(reference: Path, tmp_path: Path) -> None:
     out = tmp_path / "ds"
     # Concurrently, as on a cluster with a shared folder: the manifest lock merges their records.
-    procs = [start("render", str(out), *JOB, "--shard", f"{i}/2", "--no-progress") for i in (1, 2)]
+    # Shard 1 replaces its worker after every instance, shard 2 runs two workers in parallel:
+    # neither may change a byte.
+    procs = [start("render", str(out), *JOB, "--shard", "1/2", "--restart-every", "1", "--no-progress"),
+             start("render", str(out), *JOB, "--shard", "2/2", "--workers", "2", "--no-progress")]
     for p in procs:
         _, err = p.communicate(timeout=120)
         assert p.returncode == 0, err
@@ -237,7 +268,10 @@ def test_two_shards_in_one_folder_equal_one_run(reference: Path, tmp_path: Path)
     assert_consistent(out)
     doc = read_json(out / "manifest.json")
     assert doc["classes"] == read_json(reference / "manifest.json")["classes"] == ["chair", "mug"]
-    assert sorted(tuple(r["shard"]) for r in doc["runs"]) == [(1, 2), (2, 2)]
+    runs = {tuple(r["shard"]): r for r in doc["runs"]}
+    assert sorted(runs) == [(1, 2), (2, 2)]
+    assert runs[1, 2]["worker_starts"] == 2 and runs[1, 2]["rendered"] == 2  # restarted once
+    assert runs[2, 2]["worker_starts"] == 2 and runs[2, 2]["workers"] == 2
 
 
 def test_kill_9_then_rerun_completes_identically(reference: Path, tmp_path: Path) -> None:
