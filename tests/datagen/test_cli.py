@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[2]
 ENTRY = ROOT / "datagen" / "blender" / "entry.py"
 TINY = ["--views", "2", "--resolution", "32", "--samples", "4", "--points", "2000",
         "--surface-points", "2000"]
+JOB = ["--classes", "chair,mug", "--instances", "1", "--rooms", "1", "--seed", "11", *TINY]
 
 
 def _env() -> dict[str, str]:
@@ -45,10 +46,9 @@ def bpy_version() -> str:
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "ds"
-    r = run(sys.executable, "-m", "datagen", "render", str(out), "--classes", "chair,mug",
-            "--instances", "1", "--seed", "11", *TINY)
+    r = run(sys.executable, "-m", "datagen", "render", str(out), *JOB)
     assert r.returncode == 0, r.stderr
-    assert "2/2 instances complete" in r.stdout and "views/s" in r.stdout
+    assert "3/3 instances complete" in r.stdout and "views/s" in r.stdout
     return out
 
 
@@ -58,12 +58,12 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_render_writes_a_dataset_the_reader_accepts(dataset: Path) -> None:
     ds = Dataset(dataset)
-    assert ds.instance_ids() == ["chair/000000", "mug/000000"]
+    assert ds.instance_ids() == ["chair/000000", "mug/000000", "room/000000"]
     assert ds.seed == 11
     expected = RenderSettings(views=2, resolution=32, samples=4, n_points=2000, n_surface=2000)
     assert ds.settings == json.loads(json.dumps(expected.to_dict()))
     assert ds.manifest["blender_version"] == bpy_version()
-    assert sorted(ds.manifest["classes"]) == ["chair", "mug"]
+    assert ds.manifest["classes"] == ["chair", "mug", "room"]
     assert sorted(ds.split("train") + ds.split("val") + ds.split("test")) == ds.instance_ids()
     for inst in ds.instances():
         rec = inst.record
@@ -78,15 +78,14 @@ def test_render_writes_a_dataset_the_reader_accepts(dataset: Path) -> None:
         assert len(inst.load_pointcloud().points) == 2000
         assert inst.params()  # non-empty parameter vector
     run_entry = ds.manifest["runs"][-1]
-    assert run_entry["rendered"] == 2 and run_entry["views"] == 4 and not run_entry["in_process"]
+    assert run_entry["rendered"] == 3 and run_entry["views"] == 6 and not run_entry["in_process"]
 
 
 def test_rerun_of_a_complete_dataset_renders_nothing(dataset: Path) -> None:
     before = (dataset / "chair" / "000000" / "cameras.json").stat().st_mtime_ns
-    r = run(sys.executable, "-m", "datagen", "render", "--out", str(dataset), "--classes", "chair,mug",
-            "--instances", "1", "--seed", "11", *TINY, "--no-progress")
+    r = run(sys.executable, "-m", "datagen", "render", "--out", str(dataset), *JOB, "--no-progress")
     assert r.returncode == 0, r.stderr
-    assert "0 rendered now, 2 already there" in r.stdout
+    assert "0 rendered now, 3 already there" in r.stdout
     assert (dataset / "chair" / "000000" / "cameras.json").stat().st_mtime_ns == before
 
 
