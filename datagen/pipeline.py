@@ -644,9 +644,9 @@ def render_dataset(
     """Render (or resume) ``job`` into the dataset folder ``out``; see the module docstring.
 
     ``run_job(job_message, progress=callback)`` replaces the in-process renderer
-    (``datagen.blender.worker.run_job``) when ``options.in_process`` is set. Raises :class:`PipelineError` / :class:`DatasetError` for
-    expected problems (with nothing written), and returns a :class:`RunSummary` otherwise, also
-    when interrupted (``summary.interrupted``).
+    (``datagen.blender.worker.run_job``) when ``options.in_process`` is set. Raises
+    :class:`PipelineError` / :class:`DatasetError` for expected problems (with nothing written),
+    and returns a :class:`RunSummary` otherwise, also when interrupted (``summary.interrupted``).
     """
     options = options or RunOptions()
     stream = options.stream or sys.stderr

@@ -236,6 +236,27 @@ def test_worker_crash_fails_that_instance_and_the_run_goes_on(tmp_path: Path) ->
     assert not (tmp_path / "ds" / "mug").exists() or not any((tmp_path / "ds" / "mug").iterdir())
 
 
+def test_concurrent_runs_on_one_folder_are_refused(tmp_path: Path) -> None:
+    fcntl = pytest.importorskip("fcntl")
+    out = tmp_path / "ds"
+    job = JobSpec(classes=["chair"], instances=2)
+    opts = pipeline.RunOptions(in_process=True, progress="none")
+    pipeline.render_dataset(out, job, opts, run_job=_fake_render_job(set()))
+    with open(out / pipeline.RUN_LOCK, "a") as held:  # an unsharded run in progress
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(pipeline.PipelineError, match="another datagen render"):
+            pipeline.render_dataset(out, job, pipeline.RunOptions(in_process=True, progress="none",
+                                                                  shard=(1, 2)))
+    with open(out / pipeline.RUN_LOCK, "a") as held:  # a shard in progress
+        fcntl.flock(held, fcntl.LOCK_SH)
+        with pytest.raises(pipeline.PipelineError, match="another datagen render"):
+            pipeline.render_dataset(out, job, opts)
+        # ... but another shard may run beside it
+        s = pipeline.render_dataset(out, job, pipeline.RunOptions(in_process=True, progress="none",
+                                                                  shard=(2, 2)))
+        assert s.planned == 1 and s.skipped == 1
+
+
 def test_a_worker_that_cannot_start_leaves_nothing(tmp_path: Path) -> None:
     bad = tmp_path / "python-without-bpy"
     bad.write_text("#!/bin/sh\necho 'no bpy here' >&2\nexit 3\n")
