@@ -24,6 +24,7 @@ The machine is shared: read the ratios, which hold better than the absolute numb
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import sys
 import tempfile
@@ -47,6 +48,40 @@ from datagen.cameras import intrinsics, sample_cameras  # noqa: E402
 from datagen.settings import RenderSettings  # noqa: E402
 
 CLASS, SEED = "chair", 11
+#: None = the chair above; otherwise (params, canonical mesh) of the shape every phase renders.
+SHAPE_OVERRIDE: tuple | None = None
+
+
+def bench_shape() -> R.Shape:
+    if SHAPE_OVERRIDE is None:
+        return R.build_shape(CLASS, SEED)
+    params, mesh = SHAPE_OVERRIDE
+    return R.build_shape("sphere", SEED, mesh, params)
+
+
+def big_sphere() -> tuple:
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=6, radius=0.5)  # 81,920 faces
+    return {"class": "sphere", "material": {"base_color": [0.6, 0.5, 0.4], "roughness": 0.5, "texture": "noise",
+                                            "texture_scale": 8.0}}, mesh
+
+
+_OUT = None
+
+
+def say(*args: object) -> None:
+    """Print to the real stdout (Blender's render log on fd 1 goes to /dev/null)."""
+    print(*args, file=_OUT or sys.stdout, flush=True)
+
+
+def silence_blender() -> None:
+    global _OUT
+    sys.stdout.flush()
+    _OUT = os.fdopen(os.dup(1), "w")
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.close(devnull)
 
 
 def rss_mb() -> float:
@@ -68,7 +103,7 @@ def write_view(out: Path, i: int, image: R.Passes, gt: R.Passes | None) -> None:
 
 def bench_ours(settings: RenderSettings, poses: list[np.ndarray], out: Path) -> tuple[float, float]:
     r = R.Renderer()
-    shape = R.build_shape(CLASS, SEED)
+    shape = bench_shape()
     r.load(shape, settings, SEED)
     r.set_intrinsics(intrinsics(settings), settings.resolution, settings.resolution)
     r.render_view(poses[0])  # warm-up: first sync, BVH build, kernel set-up
@@ -90,7 +125,7 @@ def _plain_scene(settings: RenderSettings) -> tuple[object, object]:
     scene.render.use_persistent_data = False
     scene.render.use_compositing = False
     scene.render.use_sequencer = False
-    shape = R.build_shape(CLASS, SEED)
+    shape = bench_shape()
     obj = S.add_mesh_object("shape", shape.world_mesh.vertices, shape.world_mesh.faces, scene.collection)
     obj.data.materials.append(material_from_params(shape.params["material"], texture=settings.texture))
     lighting = S.sample_lighting(R._rng(SEED, R.STREAM_LIGHTS))
@@ -156,9 +191,29 @@ def bench_plain_multilayer(settings: RenderSettings, poses: list[np.ndarray], ou
     return len(poses) / (time.perf_counter() - t), len(poses) / (time.process_time() - c)
 
 
+def run_throughput(label: str, settings: RenderSettings, poses: list[np.ndarray], rounds: int, tmp: Path) -> None:
+    results: dict[str, list[tuple[float, float]]] = {"ours": [], "plain-per-pass": [], "plain-multilayer": []}
+    for rnd in range(rounds):
+        for name, fn in (("ours", bench_ours), ("plain-per-pass", bench_plain_per_pass),
+                         ("plain-multilayer", bench_plain_multilayer)):
+            out = tmp / f"{name}{rnd}"
+            out.mkdir(parents=True)
+            results[name].append(fn(settings, poses, out))
+    say(f"{label} views/s (RGB + depth + normals to files) per round, by wall clock and by process CPU time")
+    say("    (CPU-time rates are views per CPU-second of all render threads: less sensitive to other load)")
+    for name, vals in results.items():
+        wall = "  ".join(f"{w:6.2f}" for w, _ in vals)
+        cpu = "  ".join(f"{c:6.2f}" for _, c in vals)
+        say(f"    {name:17s} wall {wall}   cpu {cpu}")
+    for kind, k in (("wall", 0), ("cpu", 1)):
+        best = {name: max(v[k] for v in vals) for name, vals in results.items()}
+        say(f"    {kind:4s} ratio (best of rounds): ours / plain-per-pass = {best['ours'] / best['plain-per-pass']:.2f}x, "
+            f"ours / plain-multilayer = {best['ours'] / best['plain-multilayer']:.2f}x")
+
+
 def bench_instances(settings: RenderSettings, n: int, tmp: Path) -> None:
     r = R.Renderer()
-    print(f"(b) whole instance, {settings.views} views {settings.resolution}^2 {settings.samples} spp, "
+    say(f"(b) whole instance, {settings.views} views {settings.resolution}^2 {settings.samples} spp, "
           f"{settings.n_points} + {settings.n_surface} points:")
     rss = []
     for k in range(n):
@@ -167,19 +222,19 @@ def bench_instances(settings: RenderSettings, n: int, tmp: Path) -> None:
         rec = r.render_instance(CLASS, SEED + k, settings, out)
         wall = time.perf_counter() - t
         tm = rec["timings"]
-        print(f"    seed {SEED + k}: wall {wall:.2f} s = build {tm['build']:.2f} + render {tm['render']:.2f} + "
+        say(f"    seed {SEED + k}: wall {wall:.2f} s = build {tm['build']:.2f} + render {tm['render']:.2f} + "
               f"supervision {tm['supervision']:.2f} + write {tm['write']:.2f}; "
               f"wall / render = {wall / tm['render']:.2f}x")
         rss.append(rss_mb())
     r.close()
-    print(f"(c) RSS after each instance (MB): {', '.join(f'{x:.0f}' for x in rss)}; peak RSS {peak_rss_mb():.0f} MB")
+    say(f"(c) RSS after each instance (MB): {', '.join(f'{x:.0f}' for x in rss)}; peak RSS {peak_rss_mb():.0f} MB")
 
 
 def bench_exactness(tmp: Path) -> None:
     import igl
 
     settings = RenderSettings(views=6, resolution=96, samples=16, n_points=1000, n_surface=1000)
-    print("(d) exactness, chair seed 3, 6 views 96^2 16 spp (distances in canonical units):")
+    say("(d) exactness, chair seed 3, 6 views 96^2 16 spp (distances in canonical units):")
     for exact in (False, True):
         r = R.Renderer(exact_gt=exact)
         out = tmp / f"exact{exact}"
@@ -198,44 +253,36 @@ def bench_exactness(tmp: Path) -> None:
             sil_angs.append(ang[alpha[fg] < 255])
         d, a, s = (np.concatenate(x) for x in (dists, angs, sil_angs))
         label = "image pass + 1-spp GT pass" if exact else "image pass only (16 spp)  "
-        print(f"    {label}: distance median {np.median(d):.1e} p99 {np.percentile(d, 99):.1e} max {d.max():.1e}; "
+        say(f"    {label}: distance median {np.median(d):.1e} p99 {np.percentile(d, 99):.1e} max {d.max():.1e}; "
               f"normal angle mean {a.mean():.3f} p99 {np.percentile(a, 99):.2f} max {a.max():.2f} deg; "
               f"at silhouette pixels mean {s.mean():.2f} max {s.max():.2f} deg")
 
 
 def main() -> None:
+    global SHAPE_OVERRIDE
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--views", type=int, default=24)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--instances", type=int, default=4)
+    ap.add_argument("--big-views", type=int, default=12, help="views for the 82k-face run (0: skip)")
     args = ap.parse_args()
+    silence_blender()
 
     settings = RenderSettings(views=args.views, resolution=128, samples=16)
     poses = sample_cameras(settings, R._rng(SEED, R.STREAM_CAMERAS))
-    print(f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}, {CLASS} seed {SEED}, "
-          f"{args.views} views at 128^2, 16 spp")
+    say(f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}, {CLASS} seed {SEED}, "
+        f"{args.views} views at 128^2, 16 spp")
     with tempfile.TemporaryDirectory(prefix="ns-bench-render-") as tmp_s:
         tmp = Path(tmp_s)
-        results: dict[str, list[tuple[float, float]]] = {"ours": [], "plain-per-pass": [], "plain-multilayer": []}
-        for rnd in range(args.rounds):
-            for name, fn in (("ours", bench_ours), ("plain-per-pass", bench_plain_per_pass),
-                             ("plain-multilayer", bench_plain_multilayer)):
-                out = tmp / f"{name}{rnd}"
-                out.mkdir()
-                results[name].append(fn(settings, poses, out))
-        print("(a) views/s (RGB + depth + normals to files) per round, by wall clock and by process CPU time")
-        print("    (CPU-time rates are views per CPU-second of all render threads: less sensitive to other load)")
-        for name, vals in results.items():
-            wall = "  ".join(f"{w:6.2f}" for w, _ in vals)
-            cpu = "  ".join(f"{c:6.2f}" for _, c in vals)
-            print(f"    {name:17s} wall {wall}   cpu {cpu}")
-        for kind, k in (("wall", 0), ("cpu", 1)):
-            best = {name: max(v[k] for v in vals) for name, vals in results.items()}
-            print(f"    {kind:4s} ratio (best of rounds): ours / plain-per-pass = {best['ours'] / best['plain-per-pass']:.2f}x, "
-                  f"ours / plain-multilayer = {best['ours'] / best['plain-multilayer']:.2f}x")
+        run_throughput("(a)", settings, poses, args.rounds, tmp)
+        if args.big_views:
+            SHAPE_OVERRIDE = big_sphere()
+            big = RenderSettings(views=args.big_views, resolution=128, samples=16)
+            run_throughput("(a2) the same with an 81,920-face icosphere,", big, poses[: args.big_views], 1, tmp / "big")
+            SHAPE_OVERRIDE = None
         bench_instances(RenderSettings(views=args.views, resolution=128, samples=16), args.instances, tmp)
         bench_exactness(tmp)
-    print(f"peak RSS at exit {peak_rss_mb():.0f} MB")
+    say(f"peak RSS at exit {peak_rss_mb():.0f} MB")
 
 
 if __name__ == "__main__":

@@ -184,69 +184,26 @@ def view_near_far(bounds: np.ndarray, c2w: np.ndarray, scale: float) -> tuple[fl
 # Supervision (points.npz, pointcloud.npz)
 
 
-def _fallback_supervision(mesh: Any, settings: RenderSettings, seed: int) -> dict[str, np.ndarray]:
-    """Used only while ``datagen.supervision`` is absent: uniform points in the padded unit cube
-    labelled by ``mesh.contains`` and area-uniform surface samples with face normals."""
-    import trimesh
+def make_supervision(mesh: Any, settings: RenderSettings, seed: int, loc: np.ndarray, scale: float) -> tuple[ds.Points, ds.PointCloud]:
+    """``points.npz`` / ``pointcloud.npz`` contents for the canonical ``mesh`` via
+    :func:`datagen.supervision.make_supervision`, with ``loc``/``scale`` (world = canonical *
+    scale + loc) of the frame the instance was rendered in."""
+    from ..supervision import make_supervision as supervise
 
-    rng = np.random.default_rng(seed)
-    half = 0.5 * (1.0 + settings.padding)
-    n_near = round(settings.n_points * settings.near_surface_fraction)
-    pts = rng.uniform(-half, half, (settings.n_points - n_near, 3))
-    if n_near:
-        near, _ = trimesh.sample.sample_surface(mesh, n_near, seed=int(rng.integers(2**31)))
-        pts = np.concatenate([pts, near + rng.normal(0.0, settings.near_surface_sigma, near.shape)])
-    occ = mesh.contains(pts)
-    surf, face = trimesh.sample.sample_surface(mesh, settings.n_surface, seed=int(rng.integers(2**31)))
-    return {
-        "points": pts.astype(np.float32),
-        "occupancies": np.asarray(occ, dtype=bool),
-        "surface_points": np.asarray(surf, dtype=np.float32),
-        "surface_normals": np.asarray(mesh.face_normals[face], dtype=np.float32),
-    }
-
-
-def _first(d: dict[str, Any], *keys: str) -> Any:
-    for k in keys:
-        if k in d:
-            return d[k]
-    raise KeyError(f"supervision result has none of {keys} (has {sorted(d)})")
-
-
-def make_supervision(mesh: Any, settings: RenderSettings, seed: int) -> tuple[ds.Points, ds.PointCloud, str]:
-    """``(points, pointcloud, source)`` for the canonical ``mesh``; ``loc``/``scale`` are left at
-    0/1 for the caller to fill. ``source`` names the implementation used."""
-    try:
-        from .. import supervision as sup
-    except ImportError:
-        sup = None
-    if sup is not None and hasattr(sup, "make_supervision"):
-        import inspect
-
-        kwargs = dict(
-            n_points=settings.n_points,
-            n_surface=settings.n_surface,
-            padding=settings.padding,
-            near_surface_fraction=settings.near_surface_fraction,
-            seed=seed,
-        )
-        sig = inspect.signature(sup.make_supervision).parameters
-        if "near_surface_sigma" in sig:
-            kwargs["near_surface_sigma"] = settings.near_surface_sigma
-        out = sup.make_supervision(mesh, **kwargs)
-        source = "datagen.supervision"
-    else:
-        out = _fallback_supervision(mesh, settings, seed)
-        source = "datagen.blender.render fallback (trimesh contains + sample_surface)"
-    if isinstance(out, dict):
-        pts = _first(out, "points")
-        occ = _first(out, "occupancies")
-        surf = _first(out, "surface_points", "pointcloud", "surface")
-        nrm = _first(out, "surface_normals", "normals")
-    else:  # (Points, PointCloud)-like pair
-        p, pc = out
-        pts, occ, surf, nrm = p.points, p.occupancies, pc.points, pc.normals
-    return ds.Points(np.asarray(pts), np.asarray(occ, dtype=bool)), ds.PointCloud(np.asarray(surf), np.asarray(nrm)), source
+    sup = supervise(
+        mesh,
+        n_points=settings.n_points,
+        n_surface=settings.n_surface,
+        padding=settings.padding,
+        near_surface_fraction=settings.near_surface_fraction,
+        near_surface_sigma=settings.near_surface_sigma,
+        seed=seed,
+    )
+    loc32 = np.asarray(loc, dtype=np.float32)
+    return (
+        ds.Points(sup["points"], sup["occupancies"], loc32, float(scale)),
+        ds.PointCloud(sup["surface_points"], sup["normals"], loc32, float(scale)),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -301,8 +258,9 @@ def build_shape(class_name: str, seed: int, mesh: Any = None, params: dict[str, 
 class Renderer:
     """A Cycles scene kept alive across instances (one per worker process).
 
-    ``reset``: start from Blender's factory settings (drops every data block in the process; off
-    inside an interactive Blender session, where a dedicated scene is added instead).
+    ``reset``: start from Blender's factory settings (drops every data block in the process). With
+    ``reset=False`` (inside an interactive session) the renderer only adds its own scene, which
+    :meth:`close` removes again.
     ``threads``: fixed render thread count (None = all cores). ``exact_gt``: render the 1-sample
     ground-truth pass for depth and normals (off: take them from the image pass, where normals
     blend at silhouettes and creases; only for speed comparisons).
@@ -318,7 +276,9 @@ class Renderer:
             sc.reset_blender()
         self.threads = threads
         self.exact_gt = exact_gt
-        self.scene = bpy.data.scenes.get(self.SCENE_NAME) or bpy.data.scenes.new(self.SCENE_NAME)
+        # A scene of our own (Blender makes the name unique), so that several renderers, or one
+        # inside a user's session, never render each other's objects.
+        self.scene = bpy.data.scenes.new(self.SCENE_NAME)
         self.collection = bpy.data.collections.new("ns_instance")
         self.scene.collection.children.link(self.collection)
         self.camera = new_camera("ns_camera", self.scene.collection)
@@ -337,7 +297,7 @@ class Renderer:
     def alive(self) -> bool:
         """False once Blender's data was reset under this renderer (a factory reset elsewhere)."""
         try:
-            return self.scene.name == self.SCENE_NAME and self.camera.name is not None
+            return bool(self.scene.name and self.camera.name and self.collection.name)
         except ReferenceError:
             return False
 
@@ -470,10 +430,8 @@ class Renderer:
                 progress(i + 1, len(poses))
 
         t = time.perf_counter()
-        points, pointcloud, sup_source = make_supervision(shape.canonical_mesh, settings, int(_rng(seed, STREAM_SUPERVISION).integers(2**31)))
-        for arr in (points, pointcloud):
-            arr.loc = shape.loc.astype(np.float32)
-            arr.scale = float(shape.scale)
+        sup_seed = int(_rng(seed, STREAM_SUPERVISION).integers(2**31))
+        points, pointcloud = make_supervision(shape.canonical_mesh, settings, sup_seed, shape.loc, shape.scale)
         timings["supervision"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -497,7 +455,7 @@ class Renderer:
                     "image_pass": {"samples": settings.samples, "filter_width": IMAGE_FILTER_WIDTH},
                     "gt_pass": {"samples": GT_SAMPLES, "filter_width": GT_FILTER_WIDTH} if self.exact_gt else None,
                     "light_paths": dict(sc.LIGHT_PATHS),
-                    "supervision": sup_source,
+                    "supervision_seed": sup_seed,
                 },
             }
         )
@@ -518,9 +476,18 @@ class Renderer:
         }
 
     def close(self) -> None:
-        """Remove the instance data and the temporary folder (the scene itself stays)."""
+        """Remove everything this renderer created (instance data, camera, world, scene) and its
+        temporary folder. Safe after a factory reset freed them already."""
         with contextlib.suppress(ReferenceError):
             self.clear()
+        with contextlib.suppress(ReferenceError):
+            cam_data, world = self.camera.data, self.scene.world
+            bpy.data.objects.remove(self.camera, do_unlink=True)
+            bpy.data.cameras.remove(cam_data)
+            bpy.data.collections.remove(self.collection)
+            bpy.data.scenes.remove(self.scene)
+            if world is not None and world.users == 0:
+                bpy.data.worlds.remove(world)
         shutil.rmtree(self._tmp, ignore_errors=True)
 
 

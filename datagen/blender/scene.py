@@ -354,9 +354,13 @@ def remove_materials(materials: Sequence[Any]) -> None:
 
 
 def datablock_counts() -> dict[str, int]:
-    """How many meshes, materials, objects, lights and images exist (for leak checks)."""
+    """How many data blocks of each kind the renderer creates exist (for leak checks)."""
     d = bpy.data
     return {
+        "scenes": len(d.scenes),
+        "collections": len(d.collections),
+        "cameras": len(d.cameras),
+        "worlds": len(d.worlds),
         "objects": len(d.objects),
         "meshes": len(d.meshes),
         "materials": len(d.materials),

@@ -311,3 +311,25 @@ def test_lights_denoise_and_progress(renderer, tmp_path) -> None:
     assert lighting[1, True] != lighting[2, True]
     assert lighting[1, True] == S.sample_lighting(np.random.default_rng([1, R.STREAM_LIGHTS])).to_dict()
     assert calls == [(1, 2), (2, 2)] * 4
+
+
+def test_renderer_without_reset_is_isolated(renderer, rendered, tmp_path) -> None:
+    """A second renderer in the same session (reset=False, as inside a user's Blender) renders its
+    own scene only, and close() removes what it created."""
+    renderer.render_instance("chair", 3, RenderSettings(views=1, resolution=32, samples=1, n_points=100, n_surface=100),
+                             tmp_path / "first")  # leaves a chair loaded in the first renderer
+    before = S.datablock_counts()
+    n_scenes = len(bpy.data.scenes)
+    other = R.Renderer(reset=False)
+    params, mesh = _sphere()
+    settings = RenderSettings(views=2, resolution=48, samples=2, n_points=100, n_surface=100)
+    other.render_instance("sphere", 0, settings, tmp_path / "iso", mesh=mesh, params=params)
+    inst = _instance(tmp_path / "iso")
+    for i, v in enumerate(inst.views()):
+        pts = cv.backproject(inst.load_depth(i), v.K, v.c2w)
+        assert len(pts) > 100
+        dist, _ = _closest(mesh, pts)
+        assert dist.max() < 1e-4  # nothing of the first renderer's chair is in this image
+    other.close()
+    assert S.datablock_counts() == before and len(bpy.data.scenes) == n_scenes
+    assert renderer.alive()
