@@ -1,8 +1,36 @@
-"""The sidebar panel: View3D > Sidebar > Neural Scenes."""
+"""The sidebar panel: View3D > Sidebar > Neural Scenes, with Import, Dataset, Reconstruct parts.
+
+Fields live in ``Scene.neural_scenes``; each button copies them into the operator it runs, so the
+operators stay usable headless with explicit arguments.
+"""
 
 from __future__ import annotations
 
 import bpy
+
+from . import props, runner
+
+_HAS_PROGRESS = "progress" in bpy.types.UILayout.bl_rna.functions  # UILayout.progress: 4.0+
+
+
+def _draw_job(layout: bpy.types.UILayout, context: bpy.types.Context, slot: str) -> None:
+    items = getattr(context.window_manager, "neural_scenes_jobs", [])
+    item = next((it for it in items if it.slot == slot), None)
+    if item is None or not item.state:
+        return
+    box = layout.box()
+    running = runner.is_running(slot)
+    text = f"{item.state.lower()}: {item.message}" if item.message else item.state.lower()
+    if running and item.known_total and _HAS_PROGRESS:
+        box.progress(factor=item.progress, type="BAR", text=text)
+    elif running and item.known_total:
+        box.prop(item, "progress", text=text, slider=True)
+    else:
+        box.label(text=text, icon="ERROR" if item.state in ("FAILED",) else "INFO")
+    row = box.row(align=True)
+    if running:
+        row.operator("ns.cancel_job", text="Cancel", icon="CANCEL").slot = slot
+    row.operator("ns.show_log", text="Log", icon="TEXT").slot = slot
 
 
 class NS_PT_main(bpy.types.Panel):
@@ -13,11 +41,90 @@ class NS_PT_main(bpy.types.Panel):
     bl_category = "Neural Scenes"
 
     def draw(self, context: bpy.types.Context) -> None:
+        self.layout.label(text="Import, render datasets, reconstruct")
+
+
+class _Sub:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Neural Scenes"
+    bl_parent_id = "NS_PT_main"
+
+
+class NS_PT_import(_Sub, bpy.types.Panel):
+    bl_idname = "NS_PT_import"
+    bl_label = "Import"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        s = context.scene.neural_scenes
         layout = self.layout
-        layout.label(text="Import, render datasets, reconstruct")
+        layout.use_property_split = True
+        col = layout.column()
+        for k in props.import_option_props():
+            col.prop(s, "imp_" + k)
+        grid = layout.grid_flow(columns=2, align=True)
+        for idname, text in (
+            ("ns.import_bundle", "Bundle"),
+            ("ns.import_dataset_instance", "Instance"),
+            ("ns.import_nerf", "NeRF"),
+            ("ns.import_srn", "SRN"),
+        ):
+            op = grid.operator(idname, text=text, icon="IMPORT")
+            props.copy_into(op, s, "imp_", props.import_option_props())
 
 
-_classes = (NS_PT_main,)
+class NS_PT_dataset(_Sub, bpy.types.Panel):
+    bl_idname = "NS_PT_dataset"
+    bl_label = "Dataset"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        s = context.scene.neural_scenes
+        layout = self.layout
+        layout.use_property_split = True
+        col = layout.column()
+        for k in props.dataset_props():
+            col.prop(s, "ds_" + k)
+        op = col.operator("ns.render_dataset", icon="RENDER_STILL")
+        props.copy_into(op, s, "ds_", props.dataset_props())
+        op.mode = "ASYNC"
+        _draw_job(layout, context, "dataset")
+
+        layout.separator()
+        layout.label(text="Selected objects to a dataset instance")
+        col = layout.column()
+        for k in props.selection_props():
+            col.prop(s, "sel_" + k)
+        row = col.row()
+        row.enabled = bool(context.selected_objects)
+        op = row.operator("ns.render_selection", icon="RESTRICT_RENDER_OFF")
+        props.copy_into(op, s, "sel_", props.selection_props())
+        op.mode = "ASYNC"
+        _draw_job(layout, context, "selection")
+
+
+class NS_PT_reconstruct(_Sub, bpy.types.Panel):
+    bl_idname = "NS_PT_reconstruct"
+    bl_label = "Reconstruct"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        s = context.scene.neural_scenes
+        layout = self.layout
+        layout.use_property_split = True
+        col = layout.column()
+        for k in props.reconstruct_props():
+            if k in ("dataset", "instance") and s.rc_source == "SELECTION":
+                continue
+            if k == "selection_views" and s.rc_source != "SELECTION":
+                continue
+            col.prop(s, "rc_" + k)
+        op = col.operator("ns.reconstruct", icon="MESH_MONKEY")
+        props.copy_into(op, s, "rc_", props.reconstruct_props())
+        props.copy_into(op, s, "imp_", props.import_option_props())
+        op.mode = "ASYNC"
+        _draw_job(layout, context, "reconstruct")
+
+
+_classes = (NS_PT_main, NS_PT_import, NS_PT_dataset, NS_PT_reconstruct)
 
 
 def register() -> None:

@@ -1,32 +1,28 @@
 """The extension zip: built and validated by Blender's own tool, installed into a clean Blender,
 enabled, its panel registered, and disabled cleanly."""
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 bpy = pytest.importorskip("bpy")
 
-ROOT = Path(__file__).resolve().parents[2]
 EXT_ID = "neural_scenes"
 
 
-@pytest.fixture(scope="session")
-def extension_zip(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("ext")
-    tool = [sys.executable, str(ROOT / "scripts" / "blender_ext.py")]
-    v = subprocess.run([*tool, "validate", str(ROOT)], capture_output=True, text=True)
-    assert v.returncode == 0, v.stdout + v.stderr
-    b = subprocess.run(
-        [*tool, "build", "--source-dir", str(ROOT), "--output-dir", str(out)],
-        capture_output=True,
-        text=True,
-    )
-    assert b.returncode == 0, b.stdout + b.stderr
-    (zip_path,) = out.glob("*.zip")
-    return zip_path
+# extension_zip: tests/addon/conftest.py (shared with the other add-on tests)
+
+OPERATORS = (
+    "NS_OT_import_bundle",
+    "NS_OT_import_dataset_instance",
+    "NS_OT_import_nerf",
+    "NS_OT_import_srn",
+    "NS_OT_render_dataset",
+    "NS_OT_render_selection",
+    "NS_OT_reconstruct",
+    "NS_OT_cancel_job",
+    "NS_OT_export_scene",
+)
 
 
 def test_zip_holds_addon_and_datagen_only(extension_zip: Path) -> None:
@@ -54,6 +50,15 @@ def test_install_enable_panel_disable(extension_zip: Path) -> None:
     assert hasattr(bpy.types, "NS_PT_main")
     assert bpy.types.NS_PT_main.bl_space_type == "VIEW_3D"
     assert bpy.types.NS_PT_main.bl_region_type == "UI"
+    for name in OPERATORS:
+        assert hasattr(bpy.types, name), f"{name} not registered"
+    # preferences are registered under the extension's real package name (bl_ext.<repo>.<id>)
+    prefs = bpy.context.preferences.addons[module].preferences
+    assert prefs is not None and hasattr(prefs, "python_path")
+    assert hasattr(bpy.context.scene, "neural_scenes")
     addon_utils.disable(module, default_set=True)
     assert not addon_utils.check(module)[1]
     assert not hasattr(bpy.types, "NS_PT_main"), "panel still registered after disable"
+    for name in OPERATORS:
+        assert not hasattr(bpy.types, name), f"{name} still registered after disable"
+    assert not hasattr(bpy.types.Scene, "neural_scenes")

@@ -1,0 +1,447 @@
+"""Readers for what the importers bring in: our dataset instances and bundles, NeRF
+``transforms.json`` and SRN folders. bpy-free (numpy + stdlib) and validate-only: they return plain
+:class:`ViewSpec` records or raise :class:`InputError`/:class:`DatasetError` naming the file and the
+problem, before the importer creates anything in Blender.
+
+Conventions are converted with :mod:`datagen.conventions` only:
+- NeRF ``transform_matrix`` is Blender camera-to-world (``matrix_world``); ``cx``/``cy`` follow the
+  pixel-centre-at-``i + 0.5`` convention (nerfstudio, instant-ngp, COLMAP) like ours;
+- SRN ``pose/*.txt`` is OpenCV camera-to-world; ``intrinsics.txt`` uses integer pixel centres
+  (``cx = (W - 1) / 2`` for a centred camera), converted with ``K_from_integer_centres``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..datagen import conventions as cv
+from ..datagen import dataset as ds
+from ..datagen.bundle import Bundle, read_bundle
+from ..datagen.dataset import DatasetError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".bmp", ".webp")
+MESH_SUFFIXES = (".ply", ".glb", ".gltf", ".obj")
+
+
+class InputError(DatasetError):
+    """Bad input for an importer; ``str(e)`` is ``"<path>: <problem>"`` like DatasetError."""
+
+
+@dataclass
+class ViewSpec:
+    """One camera to create: exact K/c2w at width x height, an optional image to show."""
+
+    name: str
+    K: np.ndarray
+    c2w: np.ndarray
+    width: int
+    height: int
+    image: Path | None = None
+    near: float = 0.0
+    far: float = 0.0
+
+
+@dataclass
+class MeshSpec:
+    """A mesh file and the matrix that takes its coordinates into the file's world frame."""
+
+    path: Path
+    matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass
+class SceneSpec:
+    """Everything one import creates, validated: one collection named ``name``."""
+
+    name: str
+    source: Path
+    views: list[ViewSpec] = field(default_factory=list)
+    meshes: list[MeshSpec] = field(default_factory=list)
+    groups: dict[str, list[ViewSpec]] = field(default_factory=dict)  # split name -> views (NeRF)
+    warnings: list[str] = field(default_factory=list)
+
+    def all_views(self) -> list[ViewSpec]:
+        return self.views + [v for g in self.groups.values() for v in g]
+
+
+# ----------------------------------------------------------------------------------------------
+# Small file sniffers (no Pillow in Blender)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a PNG or JPEG from its header, without decoding it."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(26)
+            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+                w, h = struct.unpack(">II", head[16:24])
+                return int(w), int(h)
+            if head[:2] == b"\xff\xd8":
+                f.seek(2)
+                while True:
+                    marker = f.read(2)
+                    if len(marker) < 2 or marker[0] != 0xFF:
+                        break
+                    (length,) = struct.unpack(">H", f.read(2))
+                    if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
+                        h, w = struct.unpack(">xHH", f.read(5))
+                        return int(w), int(h)
+                    f.seek(length - 2, os.SEEK_CUR)
+    except OSError as e:
+        raise InputError(path, f"cannot read the image ({e})") from None
+    except struct.error:
+        pass
+    raise InputError(path, "not a PNG or JPEG image (give w and h in the file to use other formats)")
+
+
+def check_image(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise InputError(path, f"image is missing ({what})")
+    return path
+
+
+def check_mesh_file(path: Path) -> None:
+    """Cheap sanity check before Blender's importer runs: exists, known suffix, PLY header sane."""
+    if not path.is_file():
+        raise InputError(path, "mesh file is missing")
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise InputError(path, f"unsupported mesh format {suffix!r} (supported: {', '.join(MESH_SUFFIXES)})")
+    if suffix == ".ply":
+        with open(path, "rb") as f:
+            head = f.read(4096)
+        if not head.startswith(b"ply") or b"end_header" not in head:
+            raise InputError(path, "not a PLY file (no 'ply' magic or no 'end_header' in the header)")
+        header = head.split(b"end_header", 1)[0].decode("ascii", errors="replace")
+        if "element vertex" not in header:
+            raise InputError(path, "PLY header declares no vertices")
+    elif suffix == ".glb":
+        with open(path, "rb") as f:
+            if f.read(4) != b"glTF":
+                raise InputError(path, "not a binary glTF file (no 'glTF' magic)")
+
+
+def _view_near_far(v: ds.View) -> tuple[float, float]:
+    return float(v.near), float(v.far)
+
+
+# ----------------------------------------------------------------------------------------------
+# Our formats
+
+
+def _rgb_path(root: Path, rel: str | None) -> Path | None:
+    return None if rel is None else root / rel
+
+
+def views_from_dataset_views(
+    views: list[ds.View], image_roots: list[Path], cameras_path: Path, want_images: bool, prefix: str
+) -> list[ViewSpec]:
+    out = []
+    for i, v in enumerate(views):
+        image = None
+        if want_images and v.rgb is not None:
+            candidates = [r / v.rgb for r in image_roots]
+            image = next((c for c in candidates if c.is_file()), None)
+            if image is None:
+                raise InputError(
+                    candidates[0],
+                    f"image of views[{i}] in {cameras_path.name} is missing (import with images off to skip it)",
+                )
+        near, far = _view_near_far(v)
+        out.append(ViewSpec(f"{prefix}{i:04d}", v.K, v.c2w, v.width, v.height, image, near, far))
+    return out
+
+
+def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False) -> SceneSpec:
+    """A reconstruction bundle (directory or its bundle.json): mesh in the world frame + views."""
+    bundle: Bundle = read_bundle(path)
+    cams_path = bundle.file("cameras")
+    views = bundle.views()
+    # A bundle's cameras.json is the source views': images live beside it or in the source
+    # dataset's instance folder (when that is still where the bundle says).
+    roots = [bundle.root]
+    src = bundle.source or {}
+    if isinstance(src.get("dataset"), str) and isinstance(src.get("instance"), str):
+        roots.append(Path(src["dataset"]) / src["instance"])
+    mesh = bundle.mesh_path
+    check_mesh_file(mesh)
+    name = f"{bundle.method} {src.get('instance', bundle.root.name)}".strip()
+    spec = SceneSpec(name=name, source=bundle.root / "bundle.json", meshes=[MeshSpec(mesh)])
+    if views:
+        spec.views = views_from_dataset_views(views, roots, cams_path or bundle.root, want_images, "view_")
+    return spec
+
+
+def _instance_loc_scale(root: Path) -> tuple[np.ndarray, float, list[str]]:
+    """loc, scale (world = canonical * scale + loc) from pointcloud.npz or points.npz."""
+    warnings = []
+    for name in (ds.POINTCLOUD, ds.POINTS):
+        p = root / name
+        if not p.is_file():
+            continue
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                loc = np.asarray(z["loc"], dtype=np.float64).reshape(3) if "loc" in z.files else np.zeros(3)
+                scale = float(np.asarray(z["scale"]).reshape(())) if "scale" in z.files else 1.0
+        except Exception as e:
+            raise InputError(p, f"not a readable .npz file ({e})") from None
+        if not (np.all(np.isfinite(loc)) and math.isfinite(scale) and scale > 0):
+            raise InputError(p, f"loc/scale must be finite with scale > 0, got {loc.tolist()}, {scale}")
+        return loc, scale, warnings
+    warnings.append(f"{root}: no pointcloud.npz/points.npz, mesh placed with loc 0, scale 1")
+    return np.zeros(3), 1.0, warnings
+
+
+def read_instance_spec(path: str | os.PathLike[str], want_images: bool = False) -> SceneSpec:
+    """A dataset instance folder ``<dataset>/<class>/<instance>`` (cameras.json + mesh.ply).
+
+    The mesh is stored in the canonical frame and placed with the instance's ``loc``/``scale``;
+    cameras are in the world frame.
+    """
+    root = Path(path)
+    if root.name == ds.CAMERAS:
+        root = root.parent
+    if not root.is_dir():
+        raise InputError(root, "instance folder does not exist")
+    cams_path = root / ds.CAMERAS
+    views = ds.read_cameras(cams_path)
+    mesh = root / ds.MESH
+    meshes = []
+    warnings = []
+    if mesh.exists():
+        check_mesh_file(mesh)
+        loc, scale, warnings = _instance_loc_scale(root)
+        M = np.eye(4)
+        M[:3, :3] *= scale
+        M[:3, 3] = loc
+        meshes.append(MeshSpec(mesh, M))
+    else:
+        warnings.append(f"{mesh}: no mesh, importing cameras only")
+    name = f"{root.parent.name}/{root.name}" if root.parent.name else root.name
+    spec = SceneSpec(name=name, source=cams_path, meshes=meshes, warnings=warnings)
+    spec.views = views_from_dataset_views(views, [root], cams_path, want_images, "view_")
+    return spec
+
+
+# ----------------------------------------------------------------------------------------------
+# NeRF / nerfstudio / instant-ngp transforms.json
+
+NERF_SPLITS = ("train", "val", "test")
+
+
+def _num(d: dict[str, Any], key: str, path: Path, where: str) -> float | None:
+    if key not in d:
+        return None
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise InputError(path, f"{where}{key!r} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _resolve_nerf_image(root: Path, file_path: str) -> Path:
+    p = (root / file_path).resolve() if not os.path.isabs(file_path) else Path(file_path)
+    if p.suffix.lower() in IMAGE_SUFFIXES or p.is_file():
+        return p
+    # The original NeRF synthetic files omit the extension ("./train/r_0").
+    for suffix in (".png", ".jpg", ".jpeg"):
+        q = p.with_name(p.name + suffix)
+        if q.is_file():
+            return q
+    return p.with_name(p.name + ".png")
+
+
+def parse_nerf_doc(doc: Any, path: Path, want_images: bool, prefix: str = "") -> tuple[list[ViewSpec], list[str]]:
+    """Validate one parsed transforms.json; intrinsics may be global or per frame."""
+    if not isinstance(doc, dict):
+        raise InputError(path, "top level must be a JSON object")
+    frames = doc.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise InputError(path, "needs a non-empty 'frames' list")
+    warnings = []
+    distortion = [k for k in ("k1", "k2", "k3", "k4", "p1", "p2") if _num(doc, k, path, "")]
+    if distortion:
+        warnings.append(f"{path}: lens distortion ({', '.join(distortion)}) is ignored")
+    views = []
+    root = path.parent
+    for i, fr in enumerate(frames):
+        where = f"frames[{i}]."
+        if not isinstance(fr, dict):
+            raise InputError(path, f"frames[{i}] must be an object")
+        if "transform_matrix" not in fr:
+            raise InputError(path, f"{where}transform_matrix is missing")
+        try:
+            T = np.asarray(fr["transform_matrix"], dtype=np.float64)
+            c2w = cv.matrix_world_to_c2w(T)
+        except cv.ConventionError as e:
+            raise InputError(path, f"{where}transform_matrix: {e}") from None
+        except (TypeError, ValueError) as e:
+            raise InputError(path, f"{where}transform_matrix must be a 4x4 numeric matrix ({e})") from None
+
+        def get(key: str, fr: dict = fr, where: str = where) -> float | None:
+            v = _num(fr, key, path, where)
+            return _num(doc, key, path, "") if v is None else v
+
+        file_path = fr.get("file_path")
+        if file_path is not None and not isinstance(file_path, str):
+            raise InputError(path, f"{where}file_path must be a string")
+        image = _resolve_nerf_image(root, file_path) if file_path else None
+        w, h = get("w"), get("h")
+        if w is None or h is None:
+            if image is None or not image.is_file():
+                raise InputError(
+                    image or path,
+                    f"{where}: no w/h in {path.name} and the image to read the size from is missing",
+                )
+            w, h = image_size(image)
+        if w <= 0 or h <= 0 or w != int(w) or h != int(h):
+            raise InputError(path, f"{where}w and h must be positive integers, got {w}, {h}")
+        W, H = int(w), int(h)
+        fl_x, fl_y = get("fl_x"), get("fl_y")
+        if fl_x is None and fl_y is None:
+            ax, ay = get("camera_angle_x"), get("camera_angle_y")
+            if ax is None and ay is None:
+                raise InputError(path, f"{where}: no intrinsics (fl_x/fl_y or camera_angle_x)")
+            if ax is not None:
+                if not 0 < ax < math.pi:
+                    raise InputError(path, f"camera_angle_x must be in (0, pi) radians, got {ax}")
+                fl_x = 0.5 * W / math.tan(0.5 * ax)
+            if ay is not None:
+                if not 0 < ay < math.pi:
+                    raise InputError(path, f"camera_angle_y must be in (0, pi) radians, got {ay}")
+                fl_y = 0.5 * H / math.tan(0.5 * ay)
+        fl_x = fl_x if fl_x is not None else fl_y
+        fl_y = fl_y if fl_y is not None else fl_x
+        cx, cy = get("cx"), get("cy")
+        K = np.array(
+            [[fl_x, 0.0, W / 2.0 if cx is None else cx], [0.0, fl_y, H / 2.0 if cy is None else cy], [0.0, 0.0, 1.0]]
+        )
+        try:
+            K = cv.check_K(K)
+        except cv.ConventionError as e:
+            raise InputError(path, f"{where}: {e}") from None
+        if want_images:
+            if image is None:
+                raise InputError(path, f"{where}file_path is missing (import with images off to skip images)")
+            check_image(image, f"{path.name} {where}file_path")
+        name = Path(file_path).stem if file_path else f"frame_{i:04d}"
+        views.append(ViewSpec(f"{prefix}{name}", K, c2w, W, H, image if want_images else None))
+    return views, warnings
+
+
+def read_nerf_spec(path: str | os.PathLike[str], want_images: bool = False) -> SceneSpec:
+    """A transforms.json, or a folder with transforms.json or transforms_{train,val,test}.json
+    (each split becomes its own sub-collection)."""
+    path = Path(path)
+    if path.is_dir():
+        files = [path / "transforms.json"] if (path / "transforms.json").is_file() else []
+        files = files or [path / f"transforms_{s}.json" for s in NERF_SPLITS if (path / f"transforms_{s}.json").is_file()]
+        if not files:
+            raise InputError(path, "no transforms.json or transforms_{train,val,test}.json in this folder")
+    else:
+        files = [path]
+    spec = SceneSpec(name=path.stem if path.is_file() else path.name, source=files[0])
+    for f in files:
+        doc = ds.read_json(f)
+        split = f.stem.removeprefix("transforms_") if f.stem.startswith("transforms_") else ""
+        views, warnings = parse_nerf_doc(doc, f, want_images, prefix=f"{split}_" if split else "")
+        spec.warnings += warnings
+        if split and len(files) > 1:
+            spec.groups[split] = views
+        else:
+            spec.views += views
+        ply = doc.get("ply_file_path") if isinstance(doc, dict) else None
+        if isinstance(ply, str):  # nerfstudio's optional point cloud, in the same world frame
+            mesh = (f.parent / ply).resolve()
+            check_mesh_file(mesh)
+            spec.meshes.append(MeshSpec(mesh))
+    return spec
+
+
+# ----------------------------------------------------------------------------------------------
+# SRN
+
+
+def _read_numbers(path: Path) -> list[list[float]]:
+    if not path.is_file():
+        raise InputError(path, "file is missing")
+    try:
+        text = path.read_text(encoding="utf-8")
+        return [[float(x) for x in line.split()] for line in text.splitlines() if line.strip()]
+    except (UnicodeDecodeError, ValueError) as e:
+        raise InputError(path, f"expected whitespace-separated numbers ({e})") from None
+
+
+def parse_srn_intrinsics(path: Path) -> tuple[np.ndarray, int, int]:
+    """``intrinsics.txt``: ``f cx cy 0`` / grid barycentre / scale / ``H W`` -> (K in OUR pixel
+    convention, W, H)."""
+    rows = _read_numbers(path)
+    if len(rows) < 4 or len(rows[0]) < 3 or len(rows[3]) < 2:
+        raise InputError(path, "expected 4 lines: 'f cx cy 0', 'x y z', 'scale', 'H W'")
+    f, cx, cy = rows[0][:3]
+    H, W = rows[3][:2]
+    if f <= 0 or H <= 0 or W <= 0 or H != int(H) or W != int(W):
+        raise InputError(path, f"needs f > 0 and positive integer H W, got f={f}, H={H}, W={W}")
+    K_int = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+    return cv.K_from_integer_centres(K_int), int(W), int(H)
+
+
+def read_srn_spec(path: str | os.PathLike[str], want_images: bool = False) -> SceneSpec:
+    """An SRN instance folder: ``intrinsics.txt``, ``pose/*.txt`` (OpenCV c2w, 16 numbers),
+    ``rgb/*.png``. When the images' size differs from intrinsics.txt's ``H W`` (SRN ships
+    intrinsics for another resolution), K is rescaled to the images, as the SRN loaders do."""
+    root = Path(path)
+    if not root.is_dir():
+        raise InputError(root, "SRN folder does not exist")
+    K, W, H = parse_srn_intrinsics(root / "intrinsics.txt")
+    pose_dir = root / "pose"
+    poses = sorted(pose_dir.glob("*.txt")) if pose_dir.is_dir() else []
+    if not poses:
+        raise InputError(pose_dir, "no pose/*.txt files")
+    rgb_dir = root / "rgb"
+    views = []
+    first_image = next((p for ext in (".png", ".jpg") for p in sorted(rgb_dir.glob(f"*{ext}"))), None)
+    if first_image is not None:
+        iw, ih = image_size(first_image)
+        if (iw, ih) != (W, H):
+            # Continuous pixel coordinates with the pixel-edge origin scale linearly.
+            s = np.diag([iw / W, ih / H, 1.0])
+            K, W, H = s @ K, iw, ih
+    for p in poses:
+        nums = [x for row in _read_numbers(p) for x in row]
+        if len(nums) != 16:
+            raise InputError(p, f"expected 16 numbers (a 4x4 camera-to-world matrix), got {len(nums)}")
+        try:
+            c2w = cv.check_c2w(np.array(nums).reshape(4, 4))
+        except cv.ConventionError as e:
+            raise InputError(p, str(e)) from None
+        image = None
+        if want_images:
+            image = next((rgb_dir / f"{p.stem}{ext}" for ext in (".png", ".jpg") if (rgb_dir / f"{p.stem}{ext}").is_file()), None)
+            if image is None:
+                raise InputError(rgb_dir / f"{p.stem}.png", "image is missing (import with images off to skip images)")
+        views.append(ViewSpec(f"view_{p.stem}", K, c2w, W, H, image))
+    return SceneSpec(name=root.name, source=root / "intrinsics.txt", views=views)
+
+
+__all__ = [
+    "DatasetError",
+    "InputError",
+    "MeshSpec",
+    "SceneSpec",
+    "ViewSpec",
+    "check_mesh_file",
+    "image_size",
+    "parse_nerf_doc",
+    "parse_srn_intrinsics",
+    "read_bundle_spec",
+    "read_instance_spec",
+    "read_nerf_spec",
+    "read_srn_spec",
+]

@@ -1,0 +1,424 @@
+"""Operators: thin wrappers over importers, jobs and the selection renderer.
+
+Every operator works from the UI and headless (``bpy.ops.ns.<name>(...)``, EXEC_DEFAULT). Bad input
+is reported with ``self.report({'ERROR'}, "<file>: <problem>")`` and ``{'CANCELLED'}``, never a
+traceback dialog; called from Python, Blender turns that report into a RuntimeError carrying the
+message. Importers leave the file unchanged on any failure (see ``transaction``).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import traceback
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import bpy
+
+from ..datagen.dataset import DatasetError
+from . import importers, jobs, preferences, props, runner, selection_dataset
+from .formats import InputError
+
+
+def _run_reporting(op: bpy.types.Operator, fn: Callable[[], set[str]]) -> set[str]:
+    """Run ``fn``; turn any failure into an ERROR report and CANCELLED."""
+    try:
+        return fn()
+    except (DatasetError, InputError) as e:
+        op.report({"ERROR"}, str(e))
+    except (ValueError, OSError, RuntimeError, TimeoutError) as e:
+        op.report({"ERROR"}, f"{type(e).__name__}: {e}" if not str(e) else str(e))
+    except Exception as e:  # a bug: still no traceback dialog, but the console gets the trace
+        traceback.print_exc()
+        op.report({"ERROR"}, f"unexpected {type(e).__name__}: {e}")
+    return {"CANCELLED"}
+
+
+def _should_wait(mode: str) -> bool:
+    return mode == "WAIT" or (mode == "AUTO" and bpy.app.background)
+
+
+def _abspath(p: str) -> str:
+    return bpy.path.abspath(p) if p else p
+
+
+def _report_import(op: bpy.types.Operator, what: str, result: importers.ImportResult) -> None:
+    for w in result.warnings:
+        op.report({"WARNING"}, w)
+    op.report(
+        {"INFO"},
+        f"Imported {what} into '{result.collection.name}': {len(result.meshes)} mesh object(s), "
+        f"{len(result.cameras)} camera(s)",
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Import
+
+
+class _ImportBase:
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 - Blender reads a plain set
+    kind = "BUNDLE"
+    uses_directory = False
+
+    def _path(self) -> str:
+        return _abspath(self.directory if self.uses_directory else self.filepath)
+
+    def invoke(self, context: bpy.types.Context, event: Any) -> set[str]:
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        def run() -> set[str]:
+            path = self._path()
+            if not path:
+                raise InputError(Path("."), "no file or folder given")
+            result = importers.IMPORTERS[self.kind](path, context, props.import_options_from(self))
+            _report_import(self, path, result)
+            return {"FINISHED"}
+
+        return _run_reporting(self, run)
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        for k in props.import_option_props():
+            layout.prop(self, k)
+
+
+def _import_operator(name: str, idname: str, label: str, kind: str, directory: bool, glob: str) -> type:
+    annotations: dict[str, Any] = dict(props.import_option_props())
+    if directory:
+        annotations["directory"] = bpy.props.StringProperty(name="Folder", subtype="DIR_PATH", default="")
+    else:
+        annotations["filepath"] = bpy.props.StringProperty(name="File", subtype="FILE_PATH", default="")
+        annotations["filter_glob"] = bpy.props.StringProperty(default=glob, options={"HIDDEN"})
+    cls = type(
+        name,
+        (_ImportBase, bpy.types.Operator),
+        {
+            "bl_idname": idname,
+            "bl_label": label,
+            "bl_description": f"Import {label.removeprefix('Import ')}: cameras with exact intrinsics and poses",
+            "kind": kind,
+            "uses_directory": directory,
+            "__annotations__": annotations,
+        },
+    )
+    return cls
+
+
+NS_OT_import_bundle = _import_operator(
+    "NS_OT_import_bundle", "ns.import_bundle", "Import Reconstruction Bundle", "BUNDLE", False, "bundle.json"
+)
+NS_OT_import_dataset_instance = _import_operator(
+    "NS_OT_import_dataset_instance", "ns.import_dataset_instance", "Import Dataset Instance", "INSTANCE", True, ""
+)
+NS_OT_import_nerf = _import_operator(
+    "NS_OT_import_nerf", "ns.import_nerf", "Import NeRF transforms.json", "NERF", False, "*.json"
+)
+NS_OT_import_srn = _import_operator("NS_OT_import_srn", "ns.import_srn", "Import SRN Folder", "SRN", True, "")
+
+
+# ----------------------------------------------------------------------------------------------
+# Jobs
+
+
+def _finish_or_leave(op: bpy.types.Operator, slot: str, mode: str, timeout: float) -> set[str]:
+    """Wait (headless) or return at once; report the outcome."""
+    job = runner.get(slot)
+    assert job is not None
+    if not _should_wait(mode):
+        pid = getattr(job, "pid", None)
+        op.report({"INFO"}, f"{job.label} started" + (f" (pid {pid})" if pid else "") + f"; log: {job.log_path}")
+        return {"FINISHED"}
+    runner.wait(slot, timeout=timeout if timeout > 0 else None)
+    state, message = runner.outcome(slot)
+    if state != jobs.FINISHED:
+        op.report({"ERROR"}, f"{job.label}: {message} (log: {job.log_path})")
+        return {"CANCELLED"}
+    op.report({"INFO"}, f"{job.label}: {message}")
+    return {"FINISHED"}
+
+
+def _require_dir(path: str, what: str) -> Path:
+    if not path:
+        raise InputError(Path("."), f"choose the {what}")
+    return Path(path)
+
+
+class NS_OT_render_dataset(bpy.types.Operator):
+    """Render a procedural dataset with datagen in a background process"""
+
+    bl_idname = "ns.render_dataset"
+    bl_label = "Render Dataset"
+
+    __annotations__ = {
+        **props.dataset_props(),
+        "mode": props.mode_prop(),
+        "timeout": bpy.props.FloatProperty(name="Timeout", description="Seconds (Wait mode; 0 = none)", default=0.0, min=0.0),
+    }
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        def run() -> set[str]:
+            out = _require_dir(_abspath(self.out), "output folder")
+            classes = [c.strip() for c in self.classes.split(",") if c.strip()]
+            if not classes:
+                raise InputError(out, "give at least one class")
+            prefs = preferences.get_prefs(context)
+            cmd = jobs.datagen_render_command(
+                preferences.datagen_launcher(prefs),
+                out=out,
+                classes=classes,
+                instances=self.instances,
+                views=self.views,
+                resolution=self.resolution,
+                seed=self.seed,
+                samples=self.samples,
+            )
+            env = jobs.child_env(preferences.child_pythonpath(prefs))
+            log = jobs.log_path_for(preferences.log_dir(prefs), "dataset")
+            job = jobs.ProcessJob(cmd, log, label="render dataset", env=env)
+            runner.start("dataset", job, on_done=lambda j: f"dataset written to {out}")
+            return _finish_or_leave(self, "dataset", self.mode, self.timeout)
+
+        return _run_reporting(self, run)
+
+
+def _import_after(path: Path, options: importers.ImportOptions, kind: str) -> Callable[[jobs.Job], str]:
+    def on_done(job: jobs.Job) -> str:
+        result = importers.IMPORTERS[kind](path, bpy.context, options)
+        return f"imported {len(result.cameras)} camera(s), {len(result.meshes)} mesh object(s) into '{result.collection.name}'"
+
+    return on_done
+
+
+class NS_OT_render_selection(bpy.types.Operator):
+    """Render the selected objects into a dataset instance from sampled views (in this Blender,
+    one view per timer tick)"""
+
+    bl_idname = "ns.render_selection"
+    bl_label = "Render Selection to Dataset"
+
+    __annotations__ = {
+        **props.selection_props(),
+        "mode": props.mode_prop(),
+        "import_result": bpy.props.BoolProperty(name="Import result", description="Import the written instance", default=False),
+        "timeout": bpy.props.FloatProperty(name="Timeout", default=0.0, min=0.0),
+    }
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        def run() -> set[str]:
+            out = _require_dir(_abspath(self.out), "output folder")
+            settings = props.selection_settings_from(self)
+            steps = selection_dataset.render_selection_steps(context, out, settings, self.class_name, self.instance_name or None)
+            name = selection_dataset.safe_name(self.instance_name or (context.active_object or context.selected_objects[0]).name)
+            target = selection_dataset.instance_dir(out, self.class_name, name)
+            log = jobs.log_path_for(preferences.log_dir(preferences.get_prefs(context)), "selection")
+            job = jobs.StepJob(steps, label="render selection", log_path=log)
+            on_done = (
+                _import_after(target, importers.ImportOptions(images="NONE"), "INSTANCE")
+                if self.import_result
+                else (lambda j: f"instance written to {target}")
+            )
+            runner.start("selection", job, on_done=on_done)
+            return _finish_or_leave(self, "selection", self.mode, self.timeout)
+
+        return _run_reporting(self, run)
+
+
+def _then_process(first: Iterator[jobs.Progress] | None, make_job: Callable[[], jobs.ProcessJob]) -> Iterator[jobs.Progress]:
+    """Steps: run ``first`` (if any) to the end, then start the process and follow it."""
+    if first is not None:
+        yield from first
+    yield from jobs.follow(make_job())
+
+
+class NS_OT_reconstruct(bpy.types.Operator):
+    """Reconstruct with core in a background process (python -m core reconstruct), then import the
+    bundle"""
+
+    bl_idname = "ns.reconstruct"
+    bl_label = "Reconstruct"
+
+    __annotations__ = {
+        **props.reconstruct_props(),
+        **props.import_option_props(),
+        "mode": props.mode_prop(),
+        "import_result": bpy.props.BoolProperty(name="Import result", default=True),
+        "timeout": bpy.props.FloatProperty(name="Timeout", default=0.0, min=0.0),
+    }
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        def run() -> set[str]:
+            prefs = preferences.get_prefs(context)
+            python = preferences.core_python(prefs)
+            if python is None:
+                raise InputError(
+                    Path("preferences"),
+                    "set 'Python for core' (an interpreter with torch and core) in the add-on preferences",
+                )
+            ckpt = Path(_abspath(self.checkpoint))
+            if not self.checkpoint or not ckpt.is_file():
+                raise InputError(ckpt, "checkpoint file is missing")
+            out = Path(_abspath(self.out)) if self.out else Path(tempfile.mkdtemp(prefix="ns-bundle-"))
+            first = None
+            if self.source == "SELECTION":
+                tmp_ds = Path(tempfile.mkdtemp(prefix="ns-selection-"))
+                settings = selection_dataset.SelectionRenderSettings(views=self.selection_views, resolution=64, samples=8)
+                first = selection_dataset.render_selection_steps(context, tmp_ds, settings, "selection", "input")
+                dataset, instance = tmp_ds, "selection/input"
+            else:
+                dataset = _require_dir(_abspath(self.dataset), "dataset folder")
+                if not dataset.is_dir():
+                    raise InputError(dataset, "dataset folder does not exist")
+                if self.instance.count("/") != 1:
+                    raise InputError(dataset, f"instance must be '<class>/<instance>', got {self.instance!r}")
+                instance = self.instance
+            cmd = jobs.core_reconstruct_command(
+                python,
+                checkpoint=ckpt,
+                dataset=dataset,
+                instance=instance,
+                out=out,
+                method=None if self.method == "AUTO" else self.method,
+                device=self.device or None,
+            )
+            env = jobs.child_env(preferences.child_pythonpath(prefs, for_core=True))
+            log = jobs.log_path_for(preferences.log_dir(prefs), "reconstruct")
+            if first is None:
+                job: jobs.Job = jobs.ProcessJob(cmd, log, label="reconstruct", env=env)
+            else:
+                job = jobs.StepJob(
+                    _then_process(first, lambda: jobs.ProcessJob(cmd, log.with_suffix(".core.log"), label="reconstruct", env=env)),
+                    label="reconstruct",
+                    log_path=log,
+                )
+            on_done = (
+                _import_after(out, props.import_options_from(self), "BUNDLE")
+                if self.import_result
+                else (lambda j: f"bundle written to {out}")
+            )
+            runner.start("reconstruct", job, on_done=on_done)
+            return _finish_or_leave(self, "reconstruct", self.mode, self.timeout)
+
+        return _run_reporting(self, run)
+
+
+class NS_OT_cancel_job(bpy.types.Operator):
+    """Cancel a running background job (terminates its whole process group)"""
+
+    bl_idname = "ns.cancel_job"
+    bl_label = "Cancel Job"
+
+    slot: bpy.props.EnumProperty(  # type: ignore[valid-type]
+        name="Job", items=[(s, s.title(), "") for s in runner.SLOTS], default="dataset"
+    )
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        if runner.cancel(self.slot):
+            self.report({"INFO"}, f"{self.slot} job cancelled")
+            return {"FINISHED"}
+        self.report({"WARNING"}, f"no {self.slot} job is running")
+        return {"CANCELLED"}
+
+
+class NS_OT_show_log(bpy.types.Operator):
+    """Load a job's log into a Text data-block (Text Editor)"""
+
+    bl_idname = "ns.show_log"
+    bl_label = "Show Log"
+
+    slot: bpy.props.EnumProperty(name="Job", items=[(s, s.title(), "") for s in runner.SLOTS], default="dataset")  # type: ignore[valid-type]
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        job = runner.get(self.slot)
+        if job is None or job.log_path is None or not job.log_path.is_file():
+            self.report({"WARNING"}, f"no log for the {self.slot} job")
+            return {"CANCELLED"}
+        name = f"ns {self.slot} log"
+        text = bpy.data.texts.get(name) or bpy.data.texts.new(name)
+        text.from_string(job.log_path.read_text(encoding="utf-8", errors="replace"))
+        self.report({"INFO"}, f"log in Text '{name}' ({job.log_path})")
+        return {"FINISHED"}
+
+
+class NS_OT_poll_jobs(bpy.types.Operator):
+    """Poll the background jobs once (what the timer does; for headless scripts)"""
+
+    bl_idname = "ns.poll_jobs"
+    bl_label = "Poll Jobs"
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        runner.tick()
+        return {"FINISHED"}
+
+
+class NS_OT_export_scene(bpy.types.Operator):
+    """Import bundles into a fresh scene, save it as .blend and render an overview PNG"""
+
+    bl_idname = "ns.export_scene"
+    bl_label = "Export Scene Picture"
+
+    bundles: bpy.props.StringProperty(name="Bundles", description="Bundle folders, separated by ';'")  # type: ignore[valid-type]
+    blend_path: bpy.props.StringProperty(name="Blend file", subtype="FILE_PATH")  # type: ignore[valid-type]
+    png_path: bpy.props.StringProperty(name="PNG", subtype="FILE_PATH")  # type: ignore[valid-type]
+    engine: bpy.props.EnumProperty(  # type: ignore[valid-type]
+        name="Engine", items=(("WORKBENCH", "Workbench", ""), ("CYCLES", "Cycles", "")), default="WORKBENCH"
+    )
+    width: bpy.props.IntProperty(name="Width", default=960, min=16)  # type: ignore[valid-type]
+    height: bpy.props.IntProperty(name="Height", default=540, min=16)  # type: ignore[valid-type]
+    samples: bpy.props.IntProperty(name="Samples", default=8, min=1)  # type: ignore[valid-type]
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        from . import scene_export
+
+        def run() -> set[str]:
+            bundles = [b.strip() for b in self.bundles.split(";") if b.strip()]
+            info = scene_export.export_scene(
+                bundles,
+                blend_path=_abspath(self.blend_path) or None,
+                png_path=_abspath(self.png_path) or None,
+                engine=self.engine,
+                resolution=(self.width, self.height),
+                samples=self.samples,
+            )
+            self.report({"INFO"}, f"exported {len(bundles)} bundle(s): {info}")
+            return {"FINISHED"}
+
+        return _run_reporting(self, run)
+
+
+_classes = (
+    NS_OT_import_bundle,
+    NS_OT_import_dataset_instance,
+    NS_OT_import_nerf,
+    NS_OT_import_srn,
+    NS_OT_render_dataset,
+    NS_OT_render_selection,
+    NS_OT_reconstruct,
+    NS_OT_cancel_job,
+    NS_OT_show_log,
+    NS_OT_poll_jobs,
+    NS_OT_export_scene,
+)
+
+
+def menu_import(self: Any, context: bpy.types.Context) -> None:
+    self.layout.operator(NS_OT_import_bundle.bl_idname, text="Neural Scenes bundle (bundle.json)")
+    self.layout.operator(NS_OT_import_dataset_instance.bl_idname, text="Neural Scenes dataset instance")
+    self.layout.operator(NS_OT_import_nerf.bl_idname, text="NeRF cameras (transforms.json)")
+    self.layout.operator(NS_OT_import_srn.bl_idname, text="SRN cameras (folder)")
+
+
+def register() -> None:
+    for c in _classes:
+        bpy.utils.register_class(c)
+    bpy.types.TOPBAR_MT_file_import.append(menu_import)
+
+
+def unregister() -> None:
+    bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    for c in reversed(_classes):
+        bpy.utils.unregister_class(c)
+

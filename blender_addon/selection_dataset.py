@@ -1,0 +1,424 @@
+"""Render the user's selected objects into a dataset instance, in this Blender, one view per step.
+
+Why in-process and not ``python -m datagen render``: datagen renders its own procedural classes;
+the user's objects (with their materials, modifiers and lights) exist only in this Blender file.
+Exporting them for a child would lose the materials, so the current scene renders them itself,
+one view per timer tick (the UI stays usable between views; cancel takes effect at the next tick).
+
+What is written (``docs/DATASET_FORMAT.md`` layout, through ``datagen.dataset`` writers):
+``<out>/<class>/<instance>/``: ``mesh.ply`` (the selection's evaluated, triangulated meshes in the
+canonical frame: bounding box centred at 0, longest side 1), ``pointcloud.npz`` (surface samples
+with face normals, canonical frame, ``loc``/``scale`` mapping back to the world), ``cameras.json``
+(world frame), ``rgb/*.png`` (Cycles, transparent film, Standard view transform = sRGB),
+``depth/*.exr`` and ``normal/*.exr`` (ray cast against the same triangles at pixel centres: exact
+planar depth, no anti-aliased silhouettes), ``params.json``; and ``<out>/manifest.json`` (created, or
+updated when the folder already holds a dataset). No ``points.npz``: occupancy needs a watertight
+mesh, which user meshes rarely are.
+
+The instance folder is built under a ``.tmp-`` name and renamed when complete, so a cancelled or
+failed run leaves nothing half-written; the scene's settings are restored either way.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+import shutil
+import tempfile
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import bpy
+import numpy as np
+
+from .. import datagen
+from ..datagen import conventions as cv
+from ..datagen import dataset as ds
+from ..datagen.blender.camera import set_camera_K_c2w
+from . import exr
+from .formats import InputError
+from .jobs import Progress
+
+SAMPLERS = ("sphere", "hemisphere", "random")
+RENDERABLE = ("MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES", "POINTCLOUD", "VOLUME", "GPENCIL", "GREASEPENCIL")
+
+
+@dataclass
+class SelectionRenderSettings:
+    views: int = 24
+    resolution: int = 128
+    samples: int = 16
+    seed: int = 0
+    fov: float = 40.0  # horizontal field of view, degrees
+    sampler: str = "sphere"
+    distance: float = 1.2  # camera distance, in multiples of the distance that just fits the object
+    n_surface: int = 100_000  # pointcloud.npz samples
+    depth_normals: bool = True
+
+    def validate(self) -> None:
+        if self.views < 0 or self.resolution < 8 or self.samples < 1:
+            raise ValueError("views >= 0, resolution >= 8 and samples >= 1 are required")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        if not 1.0 <= self.fov < 170.0 or self.distance <= 0:
+            raise ValueError("fov must be in [1, 170) degrees and distance > 0")
+
+
+# ----------------------------------------------------------------------------------------------
+# bpy-free pieces
+
+
+def view_directions(n: int, sampler: str, seed: int) -> np.ndarray:
+    """(n, 3) unit vectors from the object centre to the cameras.
+
+    sphere / hemisphere: a Fibonacci lattice (even coverage, deterministic; never exactly at the
+    poles, where look_at with +Z up is undefined); random: uniform on the sphere from ``seed``.
+    """
+    if n == 0:
+        return np.zeros((0, 3))
+    if sampler == "random":
+        rng = np.random.default_rng(seed)
+        d = rng.normal(size=(n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d[:, 2] = np.clip(d[:, 2], -0.995, 0.995)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+    i = np.arange(n) + 0.5
+    z = 1.0 - i / n if sampler == "hemisphere" else 1.0 - 2.0 * i / n
+    z = np.clip(z, -0.995, 0.995)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0)) + (seed % 360) * np.pi / 180.0
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def sample_views(bounds: np.ndarray, s: SelectionRenderSettings) -> list[ds.View]:
+    """Cameras looking at the bounding box centre from a distance at which the bounding sphere
+    fits the field of view (times ``s.distance``)."""
+    lo, hi = np.asarray(bounds, dtype=np.float64)
+    centre = (lo + hi) / 2
+    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-6)
+    dist = s.distance * radius / np.sin(np.deg2rad(s.fov) / 2)
+    K = cv.K_from_fov(s.fov, s.resolution, s.resolution)
+    views = []
+    for i, d in enumerate(view_directions(s.views, s.sampler, s.seed)):
+        c2w = cv.look_at(centre + dist * d, centre, up=(0.0, 0.0, 1.0))
+        views.append(
+            ds.View(
+                K=K, c2w=c2w, width=s.resolution, height=s.resolution,
+                near=max(dist - radius, 1e-4), far=dist + radius,
+                rgb=f"rgb/{i:06d}.png",
+                depth=f"depth/{i:06d}.exr" if s.depth_normals else None,
+                normal=f"normal/{i:06d}.exr" if s.depth_normals else None,
+            )
+        )  # fmt: skip
+    return views
+
+
+def canonical_frame(bounds: np.ndarray) -> tuple[np.ndarray, float]:
+    """(loc, scale) of the Occupancy Networks normalisation: world = canonical * scale + loc."""
+    lo, hi = np.asarray(bounds, dtype=np.float64)
+    scale = float((hi - lo).max())
+    return (lo + hi) / 2, scale if scale > 0 else 1.0
+
+
+def ply_bytes(verts: np.ndarray, faces: np.ndarray) -> bytes:
+    """Binary little-endian PLY of a triangle mesh (float32 vertices, int32 indices)."""
+    v = np.ascontiguousarray(verts, dtype="<f4")
+    f = np.ascontiguousarray(faces, dtype="<i4")
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment neural-scenes blender selection\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode()
+    rec = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    rec["n"] = 3
+    rec["i"] = f
+    return header + v.tobytes() + rec.tobytes()
+
+
+def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` area-weighted surface samples and their face normals."""
+    rng = np.random.default_rng(seed)
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    if area.sum() <= 0:
+        raise ValueError("the selection's surface has zero area")
+    idx = rng.choice(len(faces), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tri[idx]
+    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    nrm = cross[idx] / np.maximum(area[idx], 1e-30)[:, None]
+    return pts, nrm
+
+
+def safe_name(name: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._")
+    return s or "selection"
+
+
+# ----------------------------------------------------------------------------------------------
+# Blender pieces
+
+
+def selection_triangles(objects: list[Any], depsgraph: Any) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame vertices and triangles of the objects' evaluated meshes (modifiers applied)."""
+    all_v, all_f, base = [], [], 0
+    for obj in objects:
+        ev = obj.evaluated_get(depsgraph)
+        try:
+            mesh = ev.to_mesh()
+        except RuntimeError:
+            continue
+        if mesh is None:
+            continue
+        try:
+            mesh.calc_loop_triangles()
+            nv, nt = len(mesh.vertices), len(mesh.loop_triangles)
+            if nv == 0 or nt == 0:
+                continue
+            v = np.empty(nv * 3, dtype=np.float64)
+            mesh.vertices.foreach_get("co", v)
+            t = np.empty(nt * 3, dtype=np.int64)
+            mesh.loop_triangles.foreach_get("vertices", t)
+            M = np.array(ev.matrix_world)
+            v = v.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+            all_v.append(v)
+            all_f.append(t.reshape(-1, 3) + base)
+            base += nv
+        finally:
+            ev.to_mesh_clear()
+    if not all_v:
+        return np.zeros((0, 3)), np.zeros((0, 3), int)
+    return np.vstack(all_v), np.vstack(all_f)
+
+
+def raycast_depth_normals(bvh: Any, view: ds.View) -> tuple[np.ndarray, np.ndarray]:
+    """Planar depth and world normals at the pixel centres, 0 where the ray misses."""
+    from mathutils import Vector
+
+    H, W = view.height, view.width
+    rays = cv.camera_rays(view.K, W, H).reshape(-1, 3)
+    R, t = view.c2w[:3, :3], view.c2w[:3, 3]
+    dirs = rays @ R.T
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origin = Vector(t.tolist())
+    depth = np.zeros(H * W, dtype=np.float32)
+    normal = np.zeros((H * W, 3), dtype=np.float32)
+    axis = R[:, 2]
+    for i, d in enumerate(dirs):
+        loc, nrm, _, _ = bvh.ray_cast(origin, Vector(d.tolist()))
+        if loc is not None:
+            depth[i] = float(np.dot(np.asarray(loc) - t, axis))
+            normal[i] = tuple(nrm)
+    return depth.reshape(H, W), normal.reshape(H, W, 3)
+
+
+class _Saved:
+    """Remembers attribute values to put them back in reverse order."""
+
+    def __init__(self) -> None:
+        self._items: list[tuple[Any, str, Any]] = []
+
+    def set(self, owner: Any, attr: str, value: Any) -> None:
+        self._items.append((owner, attr, getattr(owner, attr)))
+        setattr(owner, attr, value)
+
+    def restore(self) -> None:
+        for owner, attr, value in reversed(self._items):
+            with contextlib.suppress(ReferenceError, AttributeError, TypeError, ValueError):
+                setattr(owner, attr, value)
+        self._items.clear()
+
+
+def _configure_render(saved: _Saved, scene: Any, samples: int) -> None:
+    r = scene.render
+    saved.set(r, "engine", "CYCLES")
+    saved.set(scene.cycles, "samples", samples)
+    saved.set(scene.cycles, "use_denoising", False)
+    saved.set(scene.cycles, "device", "CPU")
+    saved.set(r, "film_transparent", True)
+    saved.set(r, "use_persistent_data", True)  # ~1.65x faster over many views (ARCHITECTURE.md)
+    img = r.image_settings
+    if hasattr(img, "media_type"):  # 5.0 picks the media type before the format
+        saved.set(img, "media_type", "IMAGE")
+    saved.set(img, "file_format", "PNG")
+    saved.set(img, "color_mode", "RGBA")
+    saved.set(img, "color_depth", "8")
+    saved.set(scene.view_settings, "view_transform", "Standard")  # plain sRGB, as the format says
+    saved.set(scene.view_settings, "look", "None")
+    saved.set(scene.view_settings, "exposure", 0.0)
+    saved.set(scene.view_settings, "gamma", 1.0)
+    for key in ("resolution_x", "resolution_y", "resolution_percentage", "pixel_aspect_x", "pixel_aspect_y", "filepath"):
+        saved.set(r, key, getattr(r, key))
+
+
+def validate_selection(context: Any) -> list[Any]:
+    objs = [o for o in context.selected_objects if o.type in RENDERABLE]
+    if not objs:
+        raise InputError(Path(bpy.data.filepath or "<scene>"), "select at least one mesh-like object to render")
+    return objs
+
+
+def _update_manifest(out: Path, instance_id: str, record: dict[str, Any], settings: dict[str, Any], seed: int) -> None:
+    path = out / ds.MANIFEST
+    if path.exists():
+        doc = ds.validate_manifest(ds.read_json(path), path)
+    else:
+        doc = ds.new_manifest(
+            seed=seed,
+            settings=settings,
+            classes=[],
+            generator_version=datagen.__version__,
+            blender_version=bpy.app.version_string,
+            extra={"source": "blender selection (neural_scenes add-on)"},
+        )
+    cls = instance_id.split("/")[0]
+    if cls not in doc["classes"]:
+        doc["classes"].append(cls)
+    doc["instances"][instance_id] = record
+    ds.atomic_write_json(path, doc)
+
+
+def render_selection_steps(
+    context: Any,
+    out: str | Path,
+    settings: SelectionRenderSettings,
+    class_name: str = "selection",
+    instance_name: str | None = None,
+) -> Iterator[Progress]:
+    """Validate now (bad settings, empty selection raise here), then return a generator that
+    does one unit of work per ``next()``: the mesh files, each rendered view, the finalisation.
+
+    Closing the generator early (cancel) restores the scene and removes the partial output.
+    """
+    settings.validate()
+    scene = context.scene
+    objects = validate_selection(context)
+    out = Path(out)
+    if not str(out) or str(out) == ".":
+        raise InputError(out, "choose an output folder")
+    if (out / ds.MANIFEST).exists():  # adding to a dataset: it must be one we can update
+        ds.validate_manifest(ds.read_json(out / ds.MANIFEST), out / ds.MANIFEST)
+    instance_name = safe_name(instance_name or (context.active_object or objects[0]).name)
+    instance_id = f"{safe_name(class_name)}/{instance_name}"
+    depsgraph = context.evaluated_depsgraph_get()
+    verts, faces = selection_triangles(objects, depsgraph)
+    if len(faces) == 0:
+        raise InputError(out, "the selected objects have no faces to render")
+    bounds = np.stack([verts.min(axis=0), verts.max(axis=0)])
+    views = sample_views(bounds, settings)
+    return _render_steps(scene, objects, out, settings, instance_id, verts, faces, views)
+
+
+def _render_steps(
+    scene: Any,
+    objects: list[Any],
+    out: Path,
+    settings: SelectionRenderSettings,
+    instance_id: str,
+    verts: np.ndarray,
+    faces: np.ndarray,
+    views: list[ds.View],
+) -> Iterator[Progress]:
+    bounds = np.stack([verts.min(axis=0), verts.max(axis=0)])
+    loc, scale = canonical_frame(bounds)
+    instance_name = instance_id.split("/")[1]
+    total = len(views) + 2
+    yield Progress(0, total, "preparing")
+
+    final = out / instance_id
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{ds.TMP_PREFIX}{instance_name}-", dir=final.parent))
+    saved = _Saved()
+    created: list[Any] = []
+    complete = False
+    try:
+        canon = (verts - loc) / scale
+        ds.atomic_write_bytes(tmp / ds.MESH, ply_bytes(canon, faces))
+        pts, nrm = sample_surface(canon, faces, settings.n_surface, settings.seed)
+        ds.write_pointcloud(tmp / ds.POINTCLOUD, ds.PointCloud(pts, nrm, loc.astype(np.float32), scale))
+        params = {
+            "source": "blender selection",
+            "objects": [o.name for o in objects],
+            "blend_file": bpy.data.filepath,
+            "loc": loc.tolist(),
+            "scale": scale,
+            "settings": asdict(settings),
+        }
+        ds.atomic_write_json(tmp / ds.PARAMS, params)
+        yield Progress(1, total, "mesh and point cloud written")
+
+        # Render only the selection: hide every other renderable object from the render.
+        # Lights stay (they are the user's lighting); with none, a temporary sun lights the views.
+        selected = {o.as_pointer() for o in objects}
+        for o in scene.objects:
+            if o.type in RENDERABLE and o.as_pointer() not in selected and not o.hide_render:
+                saved.set(o, "hide_render", True)
+        if not any(o.type == "LIGHT" and not o.hide_render for o in scene.objects):
+            sun_data = bpy.data.lights.new("ns sun (temporary)", "SUN")
+            sun = bpy.data.objects.new("ns sun (temporary)", sun_data)
+            created += [sun, sun_data]
+            scene.collection.objects.link(sun)
+            sun.rotation_euler = (0.7, 0.2, 0.5)
+            sun_data.energy = 3.0
+        cam_data = bpy.data.cameras.new("ns dataset camera (temporary)")
+        cam = bpy.data.objects.new(cam_data.name, cam_data)
+        created += [cam, cam_data]
+        scene.collection.objects.link(cam)
+        _configure_render(saved, scene, settings.samples)
+        saved.set(scene, "camera", cam)
+        bvh = None
+        if settings.depth_normals:
+            from mathutils.bvhtree import BVHTree
+
+            bvh = BVHTree.FromPolygons(verts.tolist(), faces.tolist(), all_triangles=True)
+        for i, v in enumerate(views):
+            set_camera_K_c2w(cam, scene, v.K, v.c2w, v.width, v.height)
+            cam_data.clip_start, cam_data.clip_end = v.near * 0.5, v.far * 2.0
+            scene.render.filepath = str(tmp / v.rgb)
+            (tmp / v.rgb).parent.mkdir(parents=True, exist_ok=True)
+            bpy.ops.render.render(write_still=True)
+            if not (tmp / v.rgb).is_file():
+                raise RuntimeError(f"Blender did not write {tmp / v.rgb}")
+            if bvh is not None:
+                depth, normal = raycast_depth_normals(bvh, v)
+                exr.write_depth(tmp / v.depth, depth)
+                exr.write_normal(tmp / v.normal, normal)
+            yield Progress(i + 2, total, "rendering views")
+
+        ds.write_cameras(tmp / ds.CAMERAS, views, extra={"source": "blender selection"})
+        if final.exists():
+            old = final.with_name(f"{ds.TMP_PREFIX}old-{final.name}")
+            shutil.rmtree(old, ignore_errors=True)
+            final.rename(old)
+            tmp.rename(final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(final)
+        record = {
+            "seed": settings.seed,
+            "status": "complete",
+            "views": len(views),
+            "sha256": {n: ds.sha256_file(final / n) for n in (ds.MESH, ds.CAMERAS, ds.POINTCLOUD)},
+        }
+        _update_manifest(out, instance_id, record, {"selection": asdict(settings)}, settings.seed)
+        complete = True
+        yield Progress(total, total, f"wrote {final}")
+    finally:
+        saved.restore()
+        if created:
+            with contextlib.suppress(Exception):
+                bpy.data.batch_remove(created)
+        if not complete:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def instance_dir(out: str | Path, class_name: str, instance_name: str) -> Path:
+    return Path(out) / safe_name(class_name) / safe_name(instance_name)
+
+
+__all__ = ["SelectionRenderSettings", "instance_dir", "render_selection_steps", "sample_views", "view_directions"]

@@ -1,0 +1,190 @@
+"""Shared fixtures of the add-on suite: the extension zip built by Blender's own tool, installed
+into a clean Blender (HOME and BLENDER_USER_RESOURCES point at a temporary folder, see
+tests/conftest.py), and small data writers for the formats the add-on imports.
+
+Tests drive the *installed* copy (``bl_ext.user_default.neural_scenes``), as a user would.
+"""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+EXT_ID = "neural_scenes"
+MODULE = f"bl_ext.user_default.{EXT_ID}"
+
+
+@pytest.fixture(scope="session")
+def extension_zip(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ext")
+    tool = [sys.executable, str(ROOT / "scripts" / "blender_ext.py")]
+    v = subprocess.run([*tool, "validate", str(ROOT)], capture_output=True, text=True)
+    assert v.returncode == 0, v.stdout + v.stderr
+    b = subprocess.run(
+        [*tool, "build", "--source-dir", str(ROOT), "--output-dir", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert b.returncode == 0, b.stdout + b.stderr
+    (zip_path,) = out.glob("*.zip")
+    return zip_path
+
+
+@pytest.fixture(scope="session")
+def installed(extension_zip: Path):
+    """Install + enable once per session; disable at the end.
+
+    Disabling matters beyond tidiness: with bpy 4.5 a class still registered when the
+    interpreter exits made the process hang after Blender's shutdown.
+    """
+    bpy = pytest.importorskip("bpy")
+    import addon_utils
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    result = bpy.ops.extensions.package_install_files(
+        filepath=str(extension_zip), repo="user_default", enable_on_install=True
+    )
+    assert result == {"FINISHED"}
+    yield MODULE
+    if addon_utils.check(MODULE)[1]:
+        addon_utils.disable(MODULE, default_set=True)
+
+
+@pytest.fixture
+def addon(installed: str) -> ModuleType:
+    """The installed add-on's ``blender_addon`` package, enabled, in an empty scene."""
+    import addon_utils
+    import bpy
+
+    if not addon_utils.check(installed)[1]:  # test_extension disables it
+        addon_utils.enable(installed, default_set=True)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    mod = importlib.import_module(f"{installed}.blender_addon")
+    yield mod
+    importlib.import_module(f"{installed}.blender_addon.runner").cancel_all()
+
+
+@pytest.fixture
+def addon_prefs(addon: ModuleType):
+    """The add-on's preferences, reset to defaults after the test."""
+    import bpy
+
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    keys = ("python_path", "core_python_path", "project_root", "log_dir")
+    saved = {k: getattr(prefs, k) for k in keys}
+    yield prefs
+    for k, v in saved.items():
+        setattr(prefs, k, v)
+
+
+# ----------------------------------------------------------------------------------------------
+# Data writers (test side: trimesh and Pillow are fine here, never inside the add-on)
+
+
+def write_mesh(path: Path, verts: np.ndarray | None = None, faces: np.ndarray | None = None) -> Path:
+    import trimesh
+
+    if verts is None:
+        m = trimesh.creation.box(extents=(1.0, 0.6, 0.4))
+    else:
+        m = trimesh.Trimesh(verts, faces, process=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    m.export(path)
+    return path
+
+
+def write_png(path: Path, width: int, height: int, color=(255, 0, 0, 255)) -> Path:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.new("RGBA", (width, height), color).save(path)
+    return path
+
+
+def random_views(rng: np.random.Generator, n: int, width: int, height: int, *, par: float = 1.0, rgb: bool = False):
+    """Cameras looking roughly at the origin with varied focal length and principal point (the
+    pixel aspect ``par`` = fx / fy is one per set: Blender keeps it per scene)."""
+    from datagen import conventions as cv
+    from datagen.dataset import View
+
+    views = []
+    for i in range(n):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        d[2] = np.clip(d[2], -0.9, 0.9)
+        eye = d / np.linalg.norm(d) * rng.uniform(1.5, 3.0)
+        c2w = cv.look_at(eye, rng.uniform(-0.1, 0.1, 3))
+        fx = rng.uniform(0.7, 1.6) * width
+        K = np.array(
+            [
+                [fx, 0.0, width / 2 + rng.uniform(-0.1, 0.1) * width],
+                [0.0, fx / par, height / 2 + rng.uniform(-0.1, 0.1) * height],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+        views.append(
+            View(K=K, c2w=c2w, width=width, height=height, near=0.5, far=5.0, rgb=f"rgb/{i:06d}.png" if rgb else None)
+        )
+    return views
+
+
+def make_bundle(root: Path, views, *, mesh: bool = True, method: str = "onet", images: bool = False) -> Path:
+    from datagen.bundle import bundle_json, write_bundle_json
+    from datagen.dataset import write_cameras
+
+    root.mkdir(parents=True, exist_ok=True)
+    files = {"cameras": "cameras.json"}
+    if mesh:
+        write_mesh(root / "mesh.ply")
+        files["mesh"] = "mesh.ply"
+    write_cameras(root / "cameras.json", views)
+    if images:
+        for v in views:
+            if v.rgb:
+                write_png(root / v.rgb, v.width, v.height)
+    doc = bundle_json(
+        method=method,
+        files=files,
+        source={"dataset": str(root.parent / "no-dataset"), "instance": "chair/000000"},
+        config={},
+        metrics={"chamfer_l1": 0.01},
+        versions={"test": "1"},
+        seed=0,
+    )
+    write_bundle_json(root, doc)
+    return root
+
+
+def scene_fingerprint() -> dict:
+    """What 'the scene exactly as it was' is compared on."""
+    import bpy
+
+    names = {
+        kind: sorted(i.name for i in getattr(bpy.data, kind))
+        for kind in ("objects", "meshes", "cameras", "collections", "images", "materials", "lights", "node_groups")
+    }
+    r = bpy.context.scene.render
+    names["render"] = (r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y)
+    names["scene_collection"] = sorted(c.name for c in bpy.context.scene.collection.children)
+    names["active_collection"] = bpy.context.view_layer.active_layer_collection.name
+    return names
+
+
+@pytest.fixture
+def helpers():
+    """The writers above, for tests (conftest modules are not importable by name)."""
+
+    class H:
+        pass
+
+    h = H()
+    for f in (write_mesh, write_png, random_views, make_bundle, scene_fingerprint):
+        setattr(h, f.__name__, staticmethod(f))
+    return h
