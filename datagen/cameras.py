@@ -93,18 +93,25 @@ def sample_c2w(
     jitter: float = 0.0,
     spiral_turns: float = 3.0,
     target: Sequence[float] = (0.0, 0.0, 0.0),
+    azimuth: Sequence[float] = (0.0, 360.0),
 ) -> list[np.ndarray]:
     """``n`` OpenCV c2w (4, 4) float64 poses from ``sampler`` (one of
     :data:`datagen.settings.CAMERA_SAMPLERS`), in the world frame.
 
     ``distance``: (min, max) camera-to-target distance; ``elevation``: (min, max) degrees above the
-    XY plane through ``target``; ``jitter``: half-size of the cube the look-at point is drawn from.
+    XY plane through ``target``; ``jitter``: half-size of the cube the look-at point is drawn from;
+    ``azimuth``: (start, end) degrees from +X towards +Y that camera directions are confined to
+    (default the full circle; rooms use their open side). Samplers map their full-circle azimuth
+    linearly onto this range (the spiral's turns then sweep the range ``spiral_turns`` times).
     Draws from ``rng`` in a fixed order (directions, then distances, then jitter), so the same
     generator state gives the same poses.
     """
     if sampler not in CAMERA_SAMPLERS:
         raise ValueError(f"sampler must be one of {CAMERA_SAMPLERS}, got {sampler!r}")
     d0, d1, e0, e1 = _check_ranges(n, distance, elevation, jitter)
+    a0, a1 = (float(x) for x in azimuth)
+    if not 0.0 < a1 - a0 <= 360.0:
+        raise ValueError(f"azimuth range must satisfy 0 < end - start <= 360, got {tuple(azimuth)}")
     target = np.asarray(target, dtype=np.float64)
     if sampler == "hemisphere":
         if e1 < 0:
@@ -124,6 +131,7 @@ def sample_c2w(
         t = np.linspace(0.0, 1.0, n) if n > 1 else np.array([0.5])
         el = e1 - t * (e1 - e0)
         az = (360.0 * spiral_turns * t) % 360.0
+    az = a0 + az * ((a1 - a0) / 360.0)
     d = rng.uniform(d0, d1, n)
     j = rng.uniform(-jitter, jitter, (n, 3)) if jitter > 0 else np.zeros((n, 3))
     u = direction(az, el)
@@ -135,24 +143,33 @@ def sample_cameras(
     rng: np.random.Generator,
     scale: float = 1.0,
     target: Sequence[float] = (0.0, 0.0, 0.0),
+    *,
+    azimuth: Sequence[float] = (0.0, 360.0),
+    min_elevation: float | None = None,
 ) -> list[np.ndarray]:
     """``settings.views`` OpenCV c2w (4, 4) poses in the world frame from ``settings.sampler``.
 
     Distances and jitter in ``settings`` are in the canonical frame (unit cube); ``scale`` converts
     them to the world frame (1 for objects rendered canonically, the room size for rooms), and
-    ``target`` is the world look-at point (the room centre for rooms).
+    ``target`` is the world look-at point (the room centre for rooms). ``azimuth`` confines the
+    directions (see :func:`sample_c2w`); ``min_elevation`` raises the lower end of
+    ``settings.elevation`` (rooms are not seen from under the floor).
     """
     if scale <= 0:
         raise ValueError(f"scale must be positive, got {scale}")
+    elevation = tuple(settings.elevation)
+    if min_elevation is not None:
+        elevation = (max(elevation[0], min_elevation), max(elevation[1], min_elevation))
     return sample_c2w(
         settings.sampler,
         settings.views,
         rng,
         distance=(settings.distance[0] * scale, settings.distance[1] * scale),
-        elevation=settings.elevation,
+        elevation=elevation,
         jitter=settings.jitter * scale,
         spiral_turns=settings.spiral_turns,
         target=target,
+        azimuth=azimuth,
     )
 
 

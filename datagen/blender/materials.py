@@ -17,7 +17,7 @@ the geometric face normal). Patterned textures drive the base colour through a t
 between ``base_color`` and ``secondary_color`` (Checker uses its own two colour inputs). Texture
 coordinates are the object's canonical frame: Object coordinates for objects rendered at the
 canonical pose, mapped by ``(p - loc) / scale`` for rooms rendered in metres, so a texture scale
-means the same thing for both.
+means the same thing for both (and furniture in a room is textured in its own canonical frame).
 
 Node sockets are addressed by index where 4.5 and 5.0 name them differently (5.0 renamed the
 "Fac" outputs of texture nodes to "Factor").
@@ -29,6 +29,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import bpy
+import numpy as np
+from mathutils import Matrix
 
 from ..settings import TEXTURES
 from .scene import set_use_nodes
@@ -57,13 +59,15 @@ def material_from_params(
     name: str = "ns_material",
     *,
     texture: str = "random",
-    texture_space: tuple[Sequence[float], float] | None = None,
+    texture_space: np.ndarray | None = None,
 ) -> Any:
     """A new Blender material for ``material`` (the dict described in the module docstring).
 
     ``texture``: ``RenderSettings.texture`` ("random" keeps the instance's). ``texture_space``:
-    ``(loc, scale)`` with canonical = (object coordinates - loc) / scale, for meshes that are not
-    in the canonical frame (rooms); None when object coordinates are canonical.
+    a 4x4 similarity (uniform scale, rotation, translation) taking the mesh's object coordinates
+    to the canonical frame its texture is defined in (rooms: ``(p - loc) / scale`` for floor and
+    walls, the inverse of each piece of furniture's placement for it); None when object
+    coordinates are already canonical.
     """
     mat = bpy.data.materials.new(name)
     set_use_nodes(mat)
@@ -94,11 +98,17 @@ def material_from_params(
     coords = nt.nodes.new("ShaderNodeTexCoord")
     vector = coords.outputs["Object"]
     if texture_space is not None:
-        loc, scale = texture_space
+        # Mapping (POINT) computes Rotation(in * Scale) + Location: a similarity s R p + t.
+        M = np.asarray(texture_space, dtype=np.float64)
+        A = M[:3, :3]
+        s = float(np.cbrt(np.linalg.det(A)))
+        if s <= 0 or np.abs(A.T @ A - s * s * np.eye(3)).max() > 1e-6 * s * s:
+            raise ValueError("texture_space must be a similarity (uniform scale, rotation, translation)")
         mapping = nt.nodes.new("ShaderNodeMapping")
-        mapping.vector_type = "POINT"  # out = in * Scale + Location
-        mapping.inputs["Scale"].default_value = (1.0 / scale,) * 3
-        mapping.inputs["Location"].default_value = tuple(-float(x) / scale for x in loc)
+        mapping.vector_type = "POINT"
+        mapping.inputs["Scale"].default_value = (s, s, s)
+        mapping.inputs["Rotation"].default_value = Matrix((A / s).tolist()).to_euler("XYZ")
+        mapping.inputs["Location"].default_value = tuple(float(x) for x in M[:3, 3])
         nt.links.new(vector, mapping.inputs["Vector"])
         vector = mapping.outputs[0]
 

@@ -69,6 +69,10 @@ STREAM_CAMERAS, STREAM_LIGHTS, STREAM_SUPERVISION, STREAM_CYCLES = 1, 2, 3, 4
 
 VIEW_LAYER = "ViewLayer"
 ROOM_CLASSES = ("room",)
+#: Rooms are open at the front (-Y, azimuth -90 deg): cameras look in from that side, within 45
+#: degrees of it (steeper side views look at the outside of the side walls), from above the floor.
+ROOM_AZIMUTH = (-135.0, -45.0)
+ROOM_MIN_ELEVATION = 10.0
 DEFAULT_MATERIAL = {"base_color": [0.6, 0.6, 0.6], "roughness": 0.5, "texture": "none"}
 
 Progress = Callable[[int, int], None]
@@ -211,10 +215,22 @@ def make_supervision(mesh: Any, settings: RenderSettings, seed: int, loc: np.nda
 
 
 @dataclass
+class Part:
+    """A material region of a shape: ``name``, ``material`` (params["material"]-style dict) and
+    ``texture_space`` (4x4 canonical_from_world similarity of its texture, None = world is
+    canonical)."""
+
+    name: str
+    material: dict[str, Any]
+    texture_space: np.ndarray | None = None
+
+
+@dataclass
 class Shape:
     """A shape ready to render: ``world_mesh`` (trimesh, world frame), ``canonical_mesh`` (same
     faces, canonical frame), ``loc`` (3,) and ``scale`` with world = canonical * scale + loc,
-    ``params`` (JSON-able), ``is_room``."""
+    ``params`` (JSON-able), ``is_room``, ``parts`` (materials) and ``face_part`` ((F,) index into
+    ``parts``, None for a single part)."""
 
     world_mesh: Any
     canonical_mesh: Any
@@ -222,13 +238,56 @@ class Shape:
     scale: float
     params: dict[str, Any]
     is_room: bool
+    parts: list[Part]
+    face_part: np.ndarray | None = None
 
 
-def build_shape(class_name: str, seed: int, mesh: Any = None, params: dict[str, Any] | None = None) -> Shape:
-    """Generate (or wrap the given) shape and work out its frames.
+def _similarity_from(loc: np.ndarray, scale: float) -> np.ndarray:
+    """4x4 matrix of p -> (p - loc) / scale."""
+    M = np.eye(4) / scale
+    M[3, 3] = 1.0
+    M[:3, 3] = -np.asarray(loc, dtype=np.float64) / scale
+    return M
+
+
+def room_face_parts(mesh: Any, records: list[dict[str, Any]], tol: float = 1e-6) -> np.ndarray:
+    """Which part each face of a room's union ``mesh`` (metres) comes from: 0 floor, 1 wall,
+    2 + k the k-th placed object (``records[k]["mesh"]``, as :func:`generate_room` returns them).
+
+    A boolean union keeps pieces of its operands' surfaces, so every face centroid lies on the
+    surface of the part it came from (distance < ``tol`` m). Faces on no object are structure:
+    floor when at or below the floor's top (z <= 0), wall otherwise.
+    """
+    import igl
+
+    centroids = np.asarray(mesh.triangles_center, dtype=np.float64)
+    labels = np.where(centroids[:, 2] <= 1e-9, 0, 1).astype(np.int32)
+    best = np.full(len(centroids), np.inf)
+    for k, rec in enumerate(records):
+        part = rec["mesh"]
+        lo, hi = np.asarray(part.bounds, dtype=np.float64) + np.array([[-tol], [tol]])
+        cand = np.flatnonzero(np.all((centroids >= lo) & (centroids <= hi), axis=1))
+        if not len(cand):
+            continue
+        d2, _, _ = igl.point_mesh_squared_distance(
+            centroids[cand], np.asarray(part.vertices, np.float64), np.asarray(part.faces, np.int64)
+        )
+        d = np.sqrt(d2)
+        take = (d < tol) & (d < best[cand])
+        labels[cand[take]] = 2 + k
+        best[cand[take]] = d[take]
+    return labels
+
+
+def build_shape(class_name: str, seed: int, mesh: Any = None, params: dict[str, Any] | None = None,
+                records: list[dict[str, Any]] | None = None) -> Shape:
+    """Generate (or wrap the given) shape and work out its frames and material parts.
 
     ``mesh``, when given, is in the frame it is rendered in: canonical for objects, metres for
-    rooms (``class_name in ROOM_CLASSES`` or ``params["kind"] == "room"``).
+    rooms (``class_name in ROOM_CLASSES`` or ``params["kind"] == "room"``). Rooms from
+    :func:`datagen.shapes.room.generate_room` (or given with its ``records``) get a floor, a wall
+    and one material per piece of furniture; other meshes one material, ``params["material"]``
+    (default grey).
     """
     import trimesh
 
@@ -237,22 +296,32 @@ def build_shape(class_name: str, seed: int, mesh: Any = None, params: dict[str, 
         if is_room:
             from ..shapes.room import generate_room
 
-            params, mesh, _objects = generate_room(seed)
+            params, mesh, records = generate_room(seed)
         else:
             from ..shapes import generate
 
             params, mesh = generate(class_name, seed)
     params = dict(params) if params is not None else {"class": class_name, "seed": int(seed)}
-    params.setdefault("material", dict(DEFAULT_MATERIAL))
+    params.setdefault("class", class_name)
     world = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), process=False)
-    if is_room:
-        lo, hi = world.bounds
-        loc, scale = (lo + hi) / 2.0, float((hi - lo).max())
-        canonical = trimesh.Trimesh((world.vertices - loc) / scale, world.faces.copy(), process=False)
-    else:
-        loc, scale = np.zeros(3), 1.0
-        canonical = world
-    return Shape(world, canonical, np.asarray(loc, dtype=np.float64), scale, params, is_room)
+    if not is_room:
+        params.setdefault("material", dict(DEFAULT_MATERIAL))
+        return Shape(world, world, np.zeros(3), 1.0, params, False, [Part("object", params["material"])])
+
+    lo, hi = world.bounds
+    loc, scale = (lo + hi) / 2.0, float((hi - lo).max())
+    canonical = trimesh.Trimesh((world.vertices - loc) / scale, world.faces.copy(), process=False)
+    room_space = _similarity_from(loc, scale)
+    if "floor_material" not in params:  # a plain metric mesh rendered as a room: one material
+        params.setdefault("material", dict(DEFAULT_MATERIAL))
+        return Shape(world, canonical, loc, scale, params, True, [Part("room", params["material"], room_space)])
+    parts = [Part("floor", params["floor_material"], room_space), Part("wall", params["wall_material"], room_space)]
+    for k, rec in enumerate(records or []):
+        # Furniture is textured in its own canonical frame, as when it is rendered alone.
+        canonical_from_world = np.linalg.inv(np.asarray(rec["world_from_canonical"], dtype=np.float64))
+        parts.append(Part(f"object_{k}_{rec['class']}", rec["instance"]["material"], canonical_from_world))
+    face_part = room_face_parts(world, records or [])
+    return Shape(world, canonical, loc, scale, params, True, parts, face_part)
 
 
 class Renderer:
@@ -315,18 +384,20 @@ class Renderer:
         self.scene.cycles.filter_width = IMAGE_FILTER_WIDTH
         self._samples = settings.samples
         self._denoise = settings.denoise
-        material_params = shape.params.get("material") or DEFAULT_MATERIAL
-        texture = resolve_texture(material_params, settings.texture)
-        space = (shape.loc, shape.scale) if shape.is_room else None
-        mat = material_from_params(material_params, "ns_material", texture=settings.texture, texture_space=space)
-        self._materials.append(mat)
-        obj = sc.add_mesh_object("ns_shape", shape.world_mesh.vertices, shape.world_mesh.faces, self.collection)
-        obj.data.materials.append(mat)
+        textures = {}
+        for part in shape.parts:
+            textures[part.name] = resolve_texture(part.material, settings.texture)
+            self._materials.append(material_from_params(
+                part.material, f"ns_{part.name}", texture=settings.texture, texture_space=part.texture_space))
+        obj = sc.add_mesh_object("ns_shape", shape.world_mesh.vertices, shape.world_mesh.faces, self.collection,
+                                 material_index=shape.face_part)
+        for mat in self._materials:
+            obj.data.materials.append(mat)
         self._objects.append(obj)
         lighting = sc.sample_lighting(_rng(seed, STREAM_LIGHTS)) if settings.randomize_lights else sc.default_lighting()
         self._objects += sc.add_lights(lighting, self.collection, centre=shape.loc, scale=shape.scale)
         sc.setup_world(self.scene, lighting, settings.background)
-        return {"texture": texture, "lighting": lighting.to_dict()}
+        return {"textures": textures, "lighting": lighting.to_dict()}
 
     # -- rendering ----------------------------------------------------------------------------
 
@@ -403,7 +474,8 @@ class Renderer:
         K = intrinsics(settings)
         W = H = settings.resolution
         self.set_intrinsics(K, W, H)
-        poses = sample_cameras(settings, _rng(seed, STREAM_CAMERAS), scale=shape.scale, target=shape.loc)
+        room_view = {"azimuth": ROOM_AZIMUTH, "min_elevation": ROOM_MIN_ELEVATION} if shape.is_room else {}
+        poses = sample_cameras(settings, _rng(seed, STREAM_CAMERAS), scale=shape.scale, target=shape.loc, **room_view)
         cycles_seeds = _rng(seed, STREAM_CYCLES).integers(0, 2**31 - 1, len(poses))
         timings["build"] = time.perf_counter() - t
 

@@ -153,10 +153,19 @@ def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
     return me
 
 
-def add_mesh_object(name: str, vertices: np.ndarray, faces: np.ndarray, collection: Any) -> Any:
+def add_mesh_object(
+    name: str, vertices: np.ndarray, faces: np.ndarray, collection: Any, material_index: np.ndarray | None = None
+) -> Any:
     """Link a new object with the mesh of ``vertices``/``faces`` at the identity transform (so
-    world coordinates are the vertex coordinates), no modifiers."""
-    obj = bpy.data.objects.new(name, mesh_from_arrays(name, vertices, faces))
+    world coordinates are the vertex coordinates), no modifiers. ``material_index`` (F,) assigns
+    each face a material slot (append the materials to ``obj.data.materials`` in slot order)."""
+    me = mesh_from_arrays(name, vertices, faces)
+    if material_index is not None:
+        idx = np.ascontiguousarray(material_index, dtype=np.int32)
+        if idx.shape != (len(me.polygons),):
+            raise ValueError(f"material_index must have one entry per face, got {idx.shape}")
+        me.polygons.foreach_set("material_index", idx)
+    obj = bpy.data.objects.new(name, me)
     obj.matrix_world.identity()
     collection.objects.link(obj)
     return obj

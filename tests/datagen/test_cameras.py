@@ -157,3 +157,16 @@ def test_bad_ranges_rejected() -> None:
         C.sample_c2w("sphere", 4, rng, distance=(0.1, 0.2), jitter=0.1)
     with pytest.raises(ValueError):
         C.sample_c2w("grid", 4, rng)
+
+
+@pytest.mark.parametrize("sampler", CAMERA_SAMPLERS)
+def test_azimuth_range_and_min_elevation(sampler) -> None:
+    s = RenderSettings(views=50, sampler=sampler, elevation=(-40.0, 70.0))
+    poses = C.sample_cameras(s, np.random.default_rng(2), azimuth=(-135.0, -45.0), min_elevation=10.0)
+    az = np.array([np.degrees(np.arctan2(p[1, 3], p[0, 3])) for p in poses])
+    el = np.array([_elevation(p, (0, 0, 0)) for p in poses])
+    assert az.min() >= -135.0 - 1e-6 and az.max() <= -45.0 + 1e-6
+    assert az.max() - az.min() > 45.0  # spread over the range, not collapsed
+    assert el.min() >= 10.0 - 1e-6 and el.max() <= 70.0 + 1e-6
+    with pytest.raises(ValueError):
+        C.sample_c2w(sampler, 3, np.random.default_rng(0), azimuth=(10.0, 10.0))

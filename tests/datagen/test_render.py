@@ -239,7 +239,7 @@ def test_background_colour_and_forced_texture(renderer, tmp_path) -> None:
                               n_points=100, n_surface=100)
     renderer.render_instance("sphere", 2, settings, tmp_path / "bg", mesh=mesh, params=params)
     inst = _instance(tmp_path / "bg")
-    assert inst.params()["render"]["texture"] == "checker"
+    assert inst.params()["render"]["textures"] == {"object": "checker"}
     for i in range(2):
         rgba, depth = inst.load_rgba(i), inst.load_depth(i)
         assert np.all(rgba[..., 3] == 255)
@@ -333,3 +333,35 @@ def test_renderer_without_reset_is_isolated(renderer, rendered, tmp_path) -> Non
     other.close()
     assert S.datablock_counts() == before and len(bpy.data.scenes) == n_scenes
     assert renderer.alive()
+
+
+def test_generated_room(renderer, tmp_path) -> None:
+    """A room from datagen.shapes.room: per-part materials, cameras on the open side, metric depth
+    on the union mesh, canonical files with the room's own loc/scale."""
+    from datagen.shapes.room import generate_room
+
+    params, world, records = generate_room(0)
+    # Face labels: each object's faces are its surface above the floor (area within 2 %).
+    labels = R.room_face_parts(world, records)
+    for k, rec in enumerate(records):
+        above = rec["mesh"].area_faces[rec["mesh"].triangles_center[:, 2] > 0].sum()
+        assert abs(world.area_faces[labels == 2 + k].sum() / above - 1) < 0.02
+    assert (labels == 0).any() and (labels == 1).any()
+
+    settings = RenderSettings(views=3, resolution=64, samples=4, elevation=(-30.0, 60.0), n_points=500, n_surface=500)
+    renderer.render_instance("room", 0, settings, tmp_path / "room")
+    inst = _instance(tmp_path / "room")
+    doc = inst.params()
+    assert set(doc["render"]["textures"]) == {"floor", "wall"} | {f"object_{k}_{r['class']}" for k, r in enumerate(records)}
+    np.testing.assert_allclose(doc["frame"]["loc"], params["loc"], atol=1e-9)
+    np.testing.assert_allclose(doc["frame"]["scale"], params["scale"], rtol=1e-12)
+    loc, scale = np.asarray(params["loc"]), params["scale"]
+    np.testing.assert_allclose(inst.load_mesh().vertices * scale + loc, world.vertices, atol=1e-6 * scale)
+    for i, v in enumerate(inst.views()):
+        d = v.c2w[:3, 3] - loc
+        az = np.degrees(np.arctan2(d[1], d[0]))
+        el = np.degrees(np.arcsin(d[2] / np.linalg.norm(d)))
+        assert R.ROOM_AZIMUTH[0] - 1e-6 <= az <= R.ROOM_AZIMUTH[1] + 1e-6
+        assert el >= R.ROOM_MIN_ELEVATION - 1e-6
+        dist, _ = _closest(world, cv.backproject(inst.load_depth(i), v.K, v.c2w))
+        assert len(dist) > 500 and np.percentile(dist, 99) < 1e-5 * scale
