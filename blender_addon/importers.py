@@ -139,7 +139,7 @@ def import_mesh_file(context: bpy.types.Context, path: Path, collection: Any) ->
     try:
         result = _call_importer(path)
     except RuntimeError as e:
-        raise InputError(path, f"Blender's importer failed: {str(e).strip()}") from None
+        raise InputError(path, f"Blender's importer failed: {_blender_message(e)}") from None
     finally:
         back = find_layer_collection(view_layer.layer_collection, previous)
         if back is not None:
@@ -160,11 +160,16 @@ def import_mesh_file(context: bpy.types.Context, path: Path, collection: Any) ->
 # Cameras
 
 
+def _blender_message(e: Exception) -> str:
+    """Blender's RuntimeError text without its 'Error: ' prefix."""
+    return str(e).strip().removeprefix("Error: ").strip()
+
+
 def _load_image(path: Path) -> Any:
     try:
         img = bpy.data.images.load(str(path), check_existing=True)
     except RuntimeError as e:
-        raise InputError(path, f"Blender cannot load the image ({str(e).strip()})") from None
+        raise InputError(path, f"Blender cannot load the image ({_blender_message(e)})") from None
     if img.size[0] == 0 or img.size[1] == 0:  # loads lazily: size 0 = undecodable file
         raise InputError(path, "not a readable image")
     return img

@@ -37,6 +37,9 @@ from .importers import ImportOptions, import_bundle
 ENGINES = {"WORKBENCH": "BLENDER_WORKBENCH", "CYCLES": "CYCLES"}
 MESH_COLOR = (0.75, 0.75, 0.78, 1.0)
 FRUSTUM_COLOR = (1.0, 0.45, 0.05, 1.0)
+BACKGROUND = (0.02, 0.02, 0.025)  # linear; dark, so grey meshes and orange frusta stand out
+#: Frustum edges at least this many pixels thick in the overview picture.
+MIN_EDGE_PX = 1.5
 
 
 def overview_c2w(bounds: np.ndarray, fov_deg: float, aspect: float) -> tuple[np.ndarray, float, float]:
@@ -75,7 +78,7 @@ def _configure_render(scene: Any, engine: str, samples: int, png: Path) -> None:
 
 
 def _add_lighting(scene: Any, collection: Any) -> None:
-    """A sun and a grey world for Cycles (Workbench ignores both)."""
+    """A sun for Cycles and a dark world (the background of both engines)."""
     sun_data = bpy.data.lights.new("ns overview sun", "SUN")
     sun_data.energy = 3.0
     sun = bpy.data.objects.new("ns overview sun", sun_data)
@@ -83,11 +86,11 @@ def _add_lighting(scene: Any, collection: Any) -> None:
     collection.objects.link(sun)
     if scene.world is None:
         scene.world = bpy.data.worlds.new("ns overview world")
-    scene.world.color = (0.35, 0.35, 0.38)
+    scene.world.color = BACKGROUND  # Workbench's film background
     if scene.world.node_tree is not None:
         bg = next((n for n in scene.world.node_tree.nodes if n.type == "BACKGROUND"), None)
         if bg is not None:
-            bg.inputs["Color"].default_value = (0.35, 0.35, 0.38, 1.0)
+            bg.inputs["Color"].default_value = (*BACKGROUND, 1.0)
 
 
 def export_scene(
@@ -143,6 +146,12 @@ def export_scene(
     c2w, dist, radius = overview_c2w(bounds, 50.0, W / H)
     K = cv.K_from_fov(50.0, W, H)
     set_camera_K_c2w(cam, scene, K, c2w, W, H)
+    # Thin frustum edges vanish in a small picture: thicken them to a pixel or two at the centre.
+    min_thickness = MIN_EDGE_PX * dist / K[0, 0]
+    for obj in objs:
+        for mod in obj.modifiers:
+            if mod.type == "WIREFRAME":
+                mod.thickness = max(mod.thickness, min_thickness)
     cam.data.clip_start = max(1e-3, (dist - 2 * radius) * 0.5)
     cam.data.clip_end = dist + 4 * radius
     scene.camera = cam

@@ -1,0 +1,195 @@
+"""blender_addon.jobs without Blender: progress parsing, process jobs (finish, fail, cancel of the
+whole process group), step jobs, and the command lines."""
+
+from __future__ import annotations
+
+import os
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from blender_addon import jobs
+
+
+@pytest.mark.parametrize(
+    ("line", "done", "total", "message"),
+    [
+        ("NS_PROGRESS 3 10 rendering chair/000001", 3, 10, "rendering chair/000001"),
+        ("NS_PROGRESS 0 2 render", 0, 2, "render"),
+        ("NS_PROGRESS 5 ? training", 5, None, "training"),
+        ("NS_PROGRESS 1.5 4", 1.5, 4, ""),
+        ("[worker 2] NS_PROGRESS 7 8 chair/000007 complete, 3.1 views/s", 7, 8, "chair/000007 complete, 3.1 views/s"),
+        ("render:  45%|####5     | 9/20 [00:01<00:02,  8.10it/s]", 9, 20, "render"),
+        (" 10%|#         | 1/10 [00:00<?, ?it/s]", 1, 10, ""),
+        ("epoch 3: 100%|##########| 1.20k/1.20k [01:02<00:00, 19.3it/s, loss=0.1]", 1200, 1200, "epoch 3"),
+    ],
+)
+def test_parse_progress(line: str, done: float, total: float | None, message: str) -> None:
+    p = jobs.parse_progress(line)
+    assert p is not None
+    assert (p.done, p.total, p.message) == (done, total, message)
+
+
+@pytest.mark.parametrize(
+    "line",
+    ["", "Fra:1 Mem:12.3M | Rendering 5/16 samples", "loss 0.5 at 3/10", "NS_PROGRESS oops", "100% done", "NS_PROGRESSIVE 1 2"],
+)
+def test_parse_progress_ignores_other_output(line: str) -> None:
+    assert jobs.parse_progress(line) is None
+
+
+def test_progress_line_round_trips() -> None:
+    line = jobs.progress_line(2, 5, "two\nlines  here")
+    assert line == "NS_PROGRESS 2 5 two lines here"
+    assert jobs.parse_progress(line) == jobs.Progress(2, 5, "two lines here")
+    assert jobs.parse_progress(jobs.progress_line(1, None)) == jobs.Progress(1, None, "")
+    assert jobs.parse_error("NS_ERROR checkpoint: not found") == "checkpoint: not found"
+    assert jobs.parse_error("NS_ERRORS") is None
+
+
+def test_log_follower_splits_carriage_returns_and_keeps_partial_lines(tmp_path: Path) -> None:
+    log = tmp_path / "x.log"
+    log.write_bytes(b"a\r\nb 1/2\rb 2/2\npart")
+    f = jobs.LogFollower(log)
+    assert f.read_lines() == ["a", "b 1/2", "b 2/2"]
+    with open(log, "ab") as fh:
+        fh.write(b"ial\n")
+    assert f.read_lines() == ["partial"]
+    assert f.read_lines(final=True) == []
+
+
+def _script(tmp_path: Path, body: str) -> list[str]:
+    p = tmp_path / "child.py"
+    p.write_text(textwrap.dedent(body))
+    return [sys.executable, str(p)]
+
+
+def test_process_job_finishes_with_progress(tmp_path: Path) -> None:
+    cmd = _script(
+        tmp_path,
+        """
+        import os, sys
+        assert os.environ["NS_PROGRESS_PROTOCOL"] == "1"
+        for i in range(1, 4):
+            print(f"NS_PROGRESS {i} 3 step", flush=True)
+        print("bye", file=sys.stderr)
+        """,
+    )
+    job = jobs.ProcessJob(cmd, tmp_path / "logs" / "a.log", label="child", env=jobs.child_env())
+    assert job.wait(timeout=30) == jobs.FINISHED
+    assert job.returncode == 0 and job.fraction == 1.0
+    assert job.progress == jobs.Progress(3, 3, "step")
+    text = (tmp_path / "logs" / "a.log").read_text()
+    assert text.startswith("# ") and "bye" in text  # the command, then stdout + stderr
+
+
+def test_process_job_failure_carries_the_error(tmp_path: Path) -> None:
+    cmd = _script(tmp_path, 'print("NS_ERROR /data/x.ckpt: not a checkpoint", flush=True); raise SystemExit(3)')
+    job = jobs.ProcessJob(cmd, tmp_path / "b.log", env=jobs.child_env())
+    assert job.wait(timeout=30) == jobs.FAILED
+    assert job.returncode == 3
+    assert "exit code 3" in job.message and "/data/x.ckpt: not a checkpoint" in job.message
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by its parent) is gone for our purposes
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(os.name != "posix", reason="process groups")
+def test_cancel_terminates_the_whole_process_group(tmp_path: Path) -> None:
+    """The child starts a grandchild that ignores SIGTERM; cancel must leave neither behind."""
+    pidfile = tmp_path / "grandchild.pid"
+    cmd = _script(
+        tmp_path,
+        f"""
+        import subprocess, sys, time
+        g = subprocess.Popen([sys.executable, "-c",
+            "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(120)"])
+        open({str(pidfile)!r}, "w").write(str(g.pid))
+        print("NS_PROGRESS 1 100 working", flush=True)
+        time.sleep(120)
+        """,
+    )
+    job = jobs.ProcessJob(cmd, tmp_path / "c.log", env=jobs.child_env(), grace=1.0)
+    deadline = time.monotonic() + 30
+    while not (pidfile.exists() and pidfile.read_text()) or job.progress is None:
+        assert job.poll() == jobs.RUNNING
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    grandchild = int(pidfile.read_text())
+    assert _alive(job.pid) and _alive(grandchild)
+    assert job.fraction == pytest.approx(0.01)
+    job.cancel()
+    assert job.state == jobs.CANCELLED
+    deadline = time.monotonic() + 10
+    while _alive(grandchild) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(job.pid)
+    assert not _alive(grandchild)
+
+
+def test_step_job_cancel_runs_cleanup_and_wait_times_out(tmp_path: Path) -> None:
+    cleaned = []
+
+    def steps():
+        try:
+            for i in range(1000):
+                yield jobs.Progress(i, 1000, "step")
+        finally:
+            cleaned.append(True)
+
+    job = jobs.StepJob(steps(), "steps", log_path=tmp_path / "s.log")
+    for _ in range(3):
+        job.poll()
+    assert job.progress == jobs.Progress(2, 1000, "step")
+    job.cancel()
+    assert job.state == jobs.CANCELLED and cleaned == [True]
+
+    def forever():
+        while True:
+            yield jobs.Waiting(0, None, "waiting")
+
+    with pytest.raises(TimeoutError):
+        jobs.StepJob(forever(), "forever").wait(timeout=0.3, interval=0.05)
+
+
+def test_step_job_failure_is_a_state_not_an_exception() -> None:
+    def steps():
+        yield jobs.Progress(1, 2)
+        raise ValueError("bad data")
+
+    job = jobs.StepJob(steps(), "failing")
+    assert job.wait(timeout=5) == jobs.FAILED
+    assert "ValueError: bad data" in job.message
+
+
+def test_commands() -> None:
+    cmd = jobs.datagen_render_command(
+        ["py", "-m", "datagen"], out="/o", classes=["chair", "mug"], instances=2, views=3, resolution=32, seed=5, samples=4
+    )
+    assert cmd == [
+        "py", "-m", "datagen", "render", "--out", "/o", "--classes", "chair,mug", "--instances", "2",
+        "--views", "3", "--resolution", "32", "--seed", "5", "--samples", "4",
+    ]  # fmt: skip
+    cmd = jobs.core_reconstruct_command("py", checkpoint="c.pt", dataset="/d", instance="chair/000000", out="/b")
+    assert cmd == ["py", "-m", "core", "reconstruct", "--checkpoint", "c.pt", "--dataset", "/d", "--instance", "chair/000000", "--out", "/b"]
+    assert jobs.core_reconstruct_command("py", checkpoint="c", dataset="d", instance="a/b", out="o", method="onet", device="cpu")[-4:] == [
+        "--method", "onet", "--device", "cpu",
+    ]  # fmt: skip
+    launcher = jobs.blender_script_launcher("/opt/blender", "/ext/datagen/blender/entry.py")
+    assert launcher[0] == "/opt/blender" and launcher[-1] == "--" and "--background" in launcher
+    env = jobs.child_env(["/ext", "/repo"], base={"PYTHONPATH": "/old"})
+    assert env["PYTHONPATH"] == os.pathsep.join(["/ext", "/repo", "/old"])
+    assert env["PYTHONUNBUFFERED"] == "1" and env[jobs.PROTOCOL_ENV] == "1"
