@@ -12,6 +12,7 @@ Conventions are converted with :mod:`datagen.conventions` only:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import struct
@@ -159,23 +160,67 @@ def views_from_dataset_views(
     return out
 
 
-def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False) -> SceneSpec:
+#: Blender's glTF importer turns glTF's +Y up into +Z up, (x, y, z) -> (x, -z, y). core writes
+#: mesh.glb with trimesh straight from world (Z-up) coordinates, so that turn is undone.
+GLTF_TO_BLENDER = np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])
+
+
+def _bundle_mesh(bundle: Bundle, textured: bool) -> MeshSpec:
+    """The bundle's mesh file: with ``textured``, core's textured export (mesh_obj, else mesh_glb)
+    when the bundle has one, else ``mesh``."""
+    if textured:
+        obj, glb = bundle.file("mesh_obj"), bundle.file("mesh_glb")
+        if obj is not None:
+            return MeshSpec(obj)
+        if glb is not None:
+            return MeshSpec(glb, GLTF_TO_BLENDER.T.copy())
+    return MeshSpec(bundle.mesh_path)
+
+
+def _source_instance_images(bundle: Bundle, n_views: int) -> tuple[list[str | None], Path] | None:
+    """core's bundles carry the source views without image paths: take them from the source
+    dataset instance's cameras.json when it is still there and has the same views."""
+    src = bundle.source or {}
+    if not (isinstance(src.get("dataset"), str) and isinstance(src.get("instance"), str)):
+        return None
+    root = Path(src["dataset"]) / src["instance"]
+    try:
+        views = ds.read_cameras(root / ds.CAMERAS)
+    except DatasetError:
+        return None
+    if len(views) != n_views:
+        return None
+    return [v.rgb for v in views], root
+
+
+def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, textured: bool = True) -> SceneSpec:
     """A reconstruction bundle (directory or its bundle.json): mesh in the world frame + views."""
     bundle: Bundle = read_bundle(path)
-    cams_path = bundle.file("cameras")
+    cams_path = bundle.file("cameras") or bundle.root / ds.CAMERAS
     views = bundle.views()
-    # A bundle's cameras.json is the source views': images live beside it or in the source
-    # dataset's instance folder (when that is still where the bundle says).
-    roots = [bundle.root]
     src = bundle.source or {}
-    if isinstance(src.get("dataset"), str) and isinstance(src.get("instance"), str):
-        roots.append(Path(src["dataset"]) / src["instance"])
-    mesh = bundle.mesh_path
-    check_mesh_file(mesh)
+    mesh = _bundle_mesh(bundle, textured)
+    check_mesh_file(mesh.path)
     name = f"{bundle.method} {src.get('instance', bundle.root.name)}".strip()
-    spec = SceneSpec(name=name, source=bundle.root / "bundle.json", meshes=[MeshSpec(mesh)])
-    if views:
-        spec.views = views_from_dataset_views(views, roots, cams_path or bundle.root, want_images, "view_")
+    spec = SceneSpec(name=name, source=bundle.root / "bundle.json", meshes=[mesh])
+    if not views:
+        return spec
+    roots = [bundle.root]
+    if want_images and all(v.rgb is None for v in views):
+        found = _source_instance_images(bundle, len(views))
+        if found is None:
+            spec.warnings.append(
+                f"{bundle.root / 'bundle.json'}: its views list no images and the source instance "
+                f"{src.get('dataset')}/{src.get('instance')} is not readable: cameras without images"
+            )
+        else:
+            rels, root = found
+            views = [dataclasses.replace(v, rgb=r) for v, r in zip(views, rels, strict=True)]
+            roots = [root]
+            cams_path = root / ds.CAMERAS
+    elif isinstance(src.get("dataset"), str) and isinstance(src.get("instance"), str):
+        roots.append(Path(src["dataset"]) / src["instance"])
+    spec.views = views_from_dataset_views(views, roots, cams_path, want_images, "view_")
     return spec
 
 

@@ -54,6 +54,7 @@ class ImportOptions:
     set_resolution: bool = True
     import_mesh: bool = True
     renderable_frusta: bool = False
+    textured: bool = True
 
     def validate(self) -> None:
         if self.up_axis not in UP_AXES:
@@ -307,7 +308,7 @@ def import_bundle(
 ) -> ImportResult:
     """A reconstruction bundle (folder or bundle.json): its mesh and its source views."""
     options = _opts(options)
-    spec = formats.read_bundle_spec(path, want_images=options.want_images)
+    spec = formats.read_bundle_spec(path, want_images=options.want_images, textured=options.textured)
     return import_scene_spec(context or bpy.context, spec, options)
 
 

@@ -109,14 +109,19 @@ def parse_progress(line: str) -> Progress | None:
     return None
 
 
+_CLI_ERROR_RE = re.compile(r"^(?:[\w.\- ]+: )?error: (?P<msg>.+)$")
+
+
 def parse_error(line: str) -> str | None:
+    """The error a line reports, or None: ``NS_ERROR <message>``, or the one-line errors of our
+    CLIs and argparse (``error: <file>: <problem>``, ``prog: error: <message>``)."""
     i = line.find(ERROR_TAG)
-    if i < 0:
-        return None
-    rest = line[i + len(ERROR_TAG) :]
-    if rest and not rest[0].isspace():
-        return None
-    return rest.strip() or "error"
+    if i >= 0:
+        rest = line[i + len(ERROR_TAG) :]
+        if not rest or rest[0].isspace():
+            return rest.strip() or "error"
+    m = _CLI_ERROR_RE.match(line.strip())
+    return m["msg"].strip() if m else None
 
 
 class LogFollower:
@@ -478,11 +483,15 @@ def core_reconstruct_command(
     out: str | os.PathLike[str],
     method: str | None = None,
     device: str | None = None,
+    progress_lines: bool = True,
     extra: Sequence[str] = (),
 ) -> list[str]:
-    """``<python> -m core reconstruct --checkpoint CKPT --dataset DS --instance ID --out BUNDLE``.
+    """``<python> -m core reconstruct --checkpoint CKPT --dataset DS --instance ID --out BUNDLE
+    [--progress-lines] [--method M] [--device D]`` (docs/CORE.md).
 
-    ``method`` is passed only when given (the checkpoint normally records it), ``device`` likewise.
+    With one ``--instance``, core writes the bundle into ``--out`` itself. ``--progress-lines``
+    makes core print the protocol's NS_PROGRESS lines. ``method`` is passed only when given (the
+    checkpoint records it; core then checks they agree), ``device`` likewise.
     """
     cmd = [
         python, "-m", "core", "reconstruct",
@@ -491,6 +500,8 @@ def core_reconstruct_command(
         "--instance", instance,
         "--out", str(out),
     ]  # fmt: skip
+    if progress_lines:
+        cmd.append("--progress-lines")
     if method:
         cmd += ["--method", method]
     if device:

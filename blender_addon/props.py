@@ -57,6 +57,9 @@ def import_option_props() -> dict[str, Any]:
             name="Set resolution", description="Set the scene's resolution from the views (exact intrinsics)", default=d.set_resolution
         ),
         "import_mesh": bpy.props.BoolProperty(name="Mesh", description="Import the mesh too", default=d.import_mesh),
+        "textured": bpy.props.BoolProperty(
+            name="Textured", description="Bundles: import the textured mesh (mesh.obj / mesh.glb) when there is one", default=d.textured
+        ),
         "renderable_frusta": bpy.props.BoolProperty(
             name="Renderable frusta", description="Also build a wireframe mesh of the frusta that shows in renders", default=d.renderable_frusta
         ),

@@ -29,14 +29,14 @@ state.mkdir(parents=True, exist_ok=True)
 (state / "argv.json").write_text(json.dumps({"argv": args, "pythonpath": os.environ.get("PYTHONPATH", ""),
                                              "protocol": os.environ.get("NS_PROGRESS_PROTOCOL")}))
 mode = os.environ["FAKE_CORE_MODE"]
-opt = {args[i]: args[i + 1] for i in range(3, len(args) - 1) if args[i].startswith("--")}
+opt = {args[i]: args[i + 1] for i in range(3, len(args) - 1) if args[i].startswith("--") and not args[i + 1].startswith("--")}
 if mode == "sleep":
     g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
     (state / "pids").write_text(f"{os.getpid()} {g.pid}")
     print("NS_PROGRESS 1 4 loading checkpoint", flush=True)
     time.sleep(120)
 elif mode == "fail":
-    print("NS_ERROR " + opt["--checkpoint"] + ": not a checkpoint of this project", flush=True)
+    print("error: " + opt["--checkpoint"] + ": not a checkpoint of this project", file=sys.stderr, flush=True)
     sys.exit(1)
 else:  # write a bundle like core would, with the datagen the add-on put on PYTHONPATH
     import numpy as np
@@ -120,7 +120,8 @@ def test_start_poll_cancel_through_operators(addon, fake_core, tmp_path: Path) -
 
     called = json.loads((fake_core["state"] / "argv.json").read_text())
     assert called["argv"][:8] == ["-m", "core", "reconstruct", "--checkpoint", str(fake_core["ckpt"]), "--dataset", str(fake_core["dataset"]), "--instance"]
-    assert called["argv"][-2:] == ["--out", str(out)]
+    assert called["argv"][called["argv"].index("--out") + 1] == str(out)
+    assert "--progress-lines" in called["argv"]
     ext_dir = Path(addon.__file__).resolve().parents[1]
     assert str(ext_dir) in called["pythonpath"].split(os.pathsep)
     assert called["protocol"] == "1"
@@ -163,6 +164,24 @@ def test_failed_reconstruct_reports_the_childs_error(addon, fake_core, helpers, 
             out=str(tmp_path / "b"), mode="WAIT", timeout=60,
         )  # fmt: skip
     assert helpers.scene_fingerprint() == before
+
+
+def test_reconstruct_from_the_selection(addon, fake_core, tmp_path: Path) -> None:
+    """Input 'selection': the selected objects become a temporary dataset instance (point cloud,
+    no views) that core reconstructs from; the bundle is imported."""
+    fake_core["set_mode"]("bundle")
+    _cube_scene()
+    out = tmp_path / "bundle"
+    r = bpy.ops.ns.reconstruct(checkpoint=str(fake_core["ckpt"]), source="SELECTION", out=str(out), mode="WAIT", timeout=60)
+    assert r == {"FINISHED"}
+    argv = json.loads((fake_core["state"] / "argv.json").read_text())["argv"]
+    ds_root = Path(argv[argv.index("--dataset") + 1])
+    assert argv[argv.index("--instance") + 1] == "selection/input"
+    inst = Dataset(ds_root).instance("selection/input")
+    pc = inst.load_pointcloud()
+    np.testing.assert_allclose(pc.loc, [0.3, -0.2, 0.5], atol=1e-6)
+    assert inst.views() == []
+    assert any(c.name.startswith("onet selection/input") for c in bpy.context.scene.collection.children)
 
 
 def test_reconstruct_refuses_a_missing_checkpoint(addon, addon_prefs, tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ file's K and c2w (Blender's own world_to_camera_view agrees with datagen.convent
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -237,3 +238,53 @@ def test_importers_leave_active_collection_and_selection(addon, helpers, tmp_pat
     bpy.ops.ns.import_bundle(filepath=str(bundle))
     assert bpy.context.view_layer.active_layer_collection.name == "user stuff"
     assert len(keep.objects) == 0  # the importer's objects went into the new collection only
+
+
+@pytest.mark.parametrize("kind", ["mesh_obj", "mesh_glb"])
+def test_bundle_textured_mesh_lands_in_the_world_frame(addon, helpers, tmp_path: Path, kind: str) -> None:
+    """core's textured export (trimesh, world coordinates as is) imports in the same place as
+    mesh.ply, whichever file; the glTF importer's Y-up turn is undone."""
+    import trimesh
+
+    from datagen.bundle import bundle_json, write_bundle_json
+
+    views = helpers.random_views(np.random.default_rng(8), 2, 32, 32)
+    root = helpers.make_bundle(tmp_path / "b", views)
+    box = trimesh.creation.box(extents=(1.0, 0.6, 0.4))
+    box.apply_translation([0.2, 0.3, 0.5])
+    rel = "mesh.obj" if kind == "mesh_obj" else "mesh.glb"
+    box.export(root / rel)
+    doc = json.loads((root / "bundle.json").read_text())
+    doc["files"][kind] = rel
+    write_bundle_json(root, bundle_json(**{k: doc[k] for k in ("method", "files", "source", "config", "metrics", "versions", "seed")}))
+    bpy.ops.ns.import_bundle(filepath=str(root), textured=True)
+    coll = bpy.context.scene.collection.children[0]
+    meshes = [o for o in coll.all_objects if o.type == "MESH"]
+    assert meshes
+    bpy.context.view_layer.update()
+    co = np.vstack([np.array([tuple(o.matrix_world @ v.co) for v in o.data.vertices]) for o in meshes])
+    np.testing.assert_allclose(co.min(axis=0), [-0.3, 0.0, 0.3], atol=1e-5)
+    np.testing.assert_allclose(co.max(axis=0), [0.7, 0.6, 0.7], atol=1e-5)
+
+
+def test_bundle_images_come_from_the_source_instance(addon, helpers, tmp_path: Path) -> None:
+    """core's bundles list their views without image paths; the images are the source
+    instance's (bundle.json source.dataset / source.instance)."""
+    from datagen.bundle import bundle_json, write_bundle_json
+
+    rng = np.random.default_rng(9)
+    views = helpers.random_views(rng, 3, 24, 16, rgb=True)
+    inst = tmp_path / "ds" / "chair" / "000004"
+    write_cameras(inst / "cameras.json", views)
+    for v in views:
+        helpers.write_png(inst / v.rgb, 24, 16)
+    bare = [dataclasses.replace(v, rgb=None) for v in views]
+    root = helpers.make_bundle(tmp_path / "bundle", bare)
+    doc = json.loads((root / "bundle.json").read_text())
+    doc["source"] = {"dataset": str(tmp_path / "ds"), "instance": "chair/000004"}
+    write_bundle_json(root, bundle_json(**{k: doc[k] for k in ("method", "files", "source", "config", "metrics", "versions", "seed")}))
+    bpy.ops.ns.import_bundle(filepath=str(root), images="BACKGROUND")
+    cams = cams_of(bpy.context.scene.collection.children[0])
+    assert len(cams) == 3
+    for cam, v in zip(cams, views, strict=True):
+        assert Path(cam.data.background_images[0].image.filepath).resolve() == (inst / v.rgb).resolve()

@@ -48,6 +48,11 @@ def test_progress_line_round_trips() -> None:
     assert jobs.parse_progress(jobs.progress_line(1, None)) == jobs.Progress(1, None, "")
     assert jobs.parse_error("NS_ERROR checkpoint: not found") == "checkpoint: not found"
     assert jobs.parse_error("NS_ERRORS") is None
+    assert jobs.parse_error("error: /d/chair/0/points.npz: file is missing") == "/d/chair/0/points.npz: file is missing"
+    assert jobs.parse_error("python -m datagen render: error: argument --classes: unknown class 'x'") == (
+        "argument --classes: unknown class 'x'"
+    )
+    assert jobs.parse_error("no errors here: all good") is None
 
 
 def test_log_follower_splits_carriage_returns_and_keeps_partial_lines(tmp_path: Path) -> None:
@@ -184,7 +189,10 @@ def test_commands() -> None:
         "--views", "3", "--resolution", "32", "--seed", "5", "--samples", "4",
     ]  # fmt: skip
     cmd = jobs.core_reconstruct_command("py", checkpoint="c.pt", dataset="/d", instance="chair/000000", out="/b")
-    assert cmd == ["py", "-m", "core", "reconstruct", "--checkpoint", "c.pt", "--dataset", "/d", "--instance", "chair/000000", "--out", "/b"]
+    assert cmd == [
+        "py", "-m", "core", "reconstruct", "--checkpoint", "c.pt", "--dataset", "/d", "--instance", "chair/000000",
+        "--out", "/b", "--progress-lines",
+    ]  # fmt: skip
     assert jobs.core_reconstruct_command("py", checkpoint="c", dataset="d", instance="a/b", out="o", method="onet", device="cpu")[-4:] == [
         "--method", "onet", "--device", "cpu",
     ]  # fmt: skip
