@@ -355,7 +355,8 @@ class NS_OT_poll_jobs(bpy.types.Operator):
 
 
 class NS_OT_export_scene(bpy.types.Operator):
-    """Import bundles into a fresh scene, save it as .blend and render an overview PNG"""
+    """Import bundles into a fresh scene, save it as .blend and render an overview PNG (in the
+    UI: into the current file, since reloading the file under a running operator is unsafe)"""
 
     bl_idname = "ns.export_scene"
     bl_label = "Export Scene Picture"
@@ -382,6 +383,7 @@ class NS_OT_export_scene(bpy.types.Operator):
                 engine=self.engine,
                 resolution=(self.width, self.height),
                 samples=self.samples,
+                fresh=bpy.app.background,
             )
             self.report({"INFO"}, f"exported {len(bundles)} bundle(s): {info}")
             return {"FINISHED"}

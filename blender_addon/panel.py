@@ -20,7 +20,8 @@ def _draw_job(layout: bpy.types.UILayout, context: bpy.types.Context, slot: str)
         return
     box = layout.box()
     running = runner.is_running(slot)
-    text = f"{item.state.lower()}: {item.message}" if item.message else item.state.lower()
+    state = item.state.lower()
+    text = item.message if item.message.lower().startswith(state) else f"{state}: {item.message}"
     if running and item.known_total and _HAS_PROGRESS:
         box.progress(factor=item.progress, type="BAR", text=text)
     elif running and item.known_total:

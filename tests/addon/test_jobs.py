@@ -201,3 +201,24 @@ def test_commands() -> None:
     env = jobs.child_env(["/ext", "/repo"], base={"PYTHONPATH": "/old"})
     assert env["PYTHONPATH"] == os.pathsep.join(["/ext", "/repo", "/old"])
     assert env["PYTHONUNBUFFERED"] == "1" and env[jobs.PROTOCOL_ENV] == "1"
+
+
+def test_commands_parse_with_the_real_clis() -> None:
+    """Contract: the command lines the add-on builds are accepted by datagen's and core's own
+    argument parsers (nothing runs)."""
+    datagen_cli = pytest.importorskip("datagen.cli")
+    cmd = jobs.datagen_render_command(
+        ["py", "-m", "datagen"], out="/o", classes=["chair"], instances=2, views=3, resolution=32, seed=5, samples=4
+    )
+    ns = datagen_cli.build_parser().parse_args(cmd[3:])
+    assert (ns.command, ns.out_option, ns.classes, ns.instances, ns.views, ns.resolution, ns.seed, ns.samples) == (
+        "render", Path("/o"), "chair", 2, 3, 32, 5, 4,
+    )  # fmt: skip
+    core_cli = pytest.importorskip("core.cli")
+    cmd = jobs.core_reconstruct_command(
+        "py", checkpoint="c.pt", dataset="/d", instance="chair/000001", out="/b", method="onet", device="cpu"
+    )
+    ns = core_cli.build_parser(None).parse_args(cmd[3:])
+    assert (ns.command, ns.checkpoint, ns.dataset, ns.instance, ns.out, ns.method, ns.device, ns.progress_lines) == (
+        "reconstruct", "c.pt", "/d", ["chair/000001"], "/b", "onet", "cpu", True,
+    )  # fmt: skip

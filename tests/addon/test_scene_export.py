@@ -72,3 +72,14 @@ def test_export_scene_command_line(helpers, extension_zip: Path, tmp_path: Path,
     summary = json.loads(r.stdout[r.stdout.index("{\n") : r.stdout.rindex("}") + 1])
     assert summary["cameras"] == 7 and Path(summary["blend"]).is_file()
     _picture_checks(out / "s.png", (160, 120))
+
+
+def test_export_scene_operator(addon, helpers, tmp_path: Path) -> None:
+    bundles = _two_bundles(helpers, tmp_path)
+    png = tmp_path / "op.png"
+    r = bpy.ops.ns.export_scene(bundles=";".join(map(str, bundles)), png_path=str(png), width=160, height=120)
+    assert r == {"FINISHED"}
+    _picture_checks(png, (160, 120))
+    assert len([o for o in bpy.data.objects if o.type == "CAMERA"]) == 8
+    with pytest.raises(RuntimeError, match=r"nope.*bundle\.json: file is missing"):
+        bpy.ops.ns.export_scene(bundles=str(tmp_path / "nope"), png_path=str(png))

@@ -1,0 +1,94 @@
+"""The panel's draw code against a recording stand-in for UILayout (headless Blender cannot draw):
+every field it shows exists in the scene settings, every button's operator exists and gets only
+properties it has, and the job box shows progress and a cancel button while a job runs."""
+
+from __future__ import annotations
+
+import importlib
+from types import SimpleNamespace
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+
+class Layout:
+    """Records prop/operator calls; operator() returns a namespace that checks property names."""
+
+    def __init__(self, log: list) -> None:
+        self.log = log
+        self.use_property_split = False
+        self.enabled = True
+
+    def _child(self, *a, **k) -> Layout:
+        return Layout(self.log)
+
+    column = row = box = grid_flow = _child
+
+    def prop(self, data, name, **kw) -> None:
+        assert hasattr(data, name), name
+        self.log.append(("prop", name))
+
+    def operator(self, idname, **kw):
+        mod, name = idname.split(".")
+        rna = getattr(getattr(bpy.ops, mod), name).get_rna_type()  # KeyError if not registered
+        names = {p.identifier for p in rna.properties}
+        self.log.append(("operator", idname))
+
+        class Props(SimpleNamespace):
+            def __setattr__(self, key, value):
+                assert key in names, f"{idname} has no property {key!r}"
+                super().__setattr__(key, value)
+
+        return Props()
+
+    def label(self, **kw) -> None:
+        self.log.append(("label", kw.get("text")))
+
+    def progress(self, **kw) -> None:
+        self.log.append(("progress", kw.get("factor")))
+
+    def separator(self, **kw) -> None:
+        pass
+
+
+def _draw(panel_cls) -> list:
+    log: list = []
+    panel_cls.draw(SimpleNamespace(layout=Layout(log)), bpy.context)
+    return log
+
+
+def test_panels_draw(addon) -> None:
+    for name in ("NS_PT_main", "NS_PT_import", "NS_PT_dataset", "NS_PT_reconstruct"):
+        assert _draw(getattr(bpy.types, name))
+    ops = [x[1] for x in _draw(bpy.types.NS_PT_import) if x[0] == "operator"]
+    assert ops == ["ns.import_bundle", "ns.import_dataset_instance", "ns.import_nerf", "ns.import_srn"]
+    bpy.context.scene.neural_scenes.rc_source = "SELECTION"
+    props = [x[1] for x in _draw(bpy.types.NS_PT_reconstruct) if x[0] == "prop"]
+    assert "rc_selection_views" in props and "rc_instance" not in props
+
+
+def test_job_box_shows_progress_and_cancel(addon, tmp_path) -> None:
+    jobs = importlib.import_module(f"{addon.__name__}.jobs")
+    runner = importlib.import_module(f"{addon.__name__}.runner")
+
+    def steps():
+        yield jobs.Progress(1, 4, "halfway there")
+        yield jobs.Progress(2, 4, "halfway there")
+
+    runner.start("dataset", jobs.StepJob(steps(), "test job"))
+    runner.poll("dataset")
+    log = _draw(bpy.types.NS_PT_dataset)
+    assert ("progress", 0.25) in log or any(x == ("prop", "progress") for x in log)
+    assert ("operator", "ns.cancel_job") in log
+    runner.cancel("dataset")
+    log = _draw(bpy.types.NS_PT_dataset)
+    assert ("operator", "ns.cancel_job") not in log
+    assert any(x[0] == "label" and x[1] and x[1].startswith("cancelled") for x in log)
+
+
+def test_preferences_draw(addon) -> None:
+    prefs = bpy.context.preferences.addons["bl_ext.user_default.neural_scenes"].preferences
+    log: list = []
+    type(prefs).draw(SimpleNamespace(layout=Layout(log), **{k: getattr(prefs, k) for k in ("python_path", "core_python_path", "project_root", "log_dir")}), bpy.context)
+    assert [x[1] for x in log if x[0] == "prop"] == ["python_path", "core_python_path", "project_root", "log_dir"]
