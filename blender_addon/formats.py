@@ -108,8 +108,9 @@ def check_image(path: Path, what: str) -> Path:
     return path
 
 
-def check_mesh_file(path: Path) -> None:
-    """Cheap sanity check before Blender's importer runs: exists, known suffix, PLY header sane."""
+def check_mesh_file(path: Path) -> int | None:
+    """Cheap sanity check before Blender's importer runs: exists, known suffix, PLY header sane.
+    Returns the PLY's vertex count (None for other formats)."""
     if not path.is_file():
         raise InputError(path, "mesh file is missing")
     suffix = path.suffix.lower()
@@ -121,12 +122,15 @@ def check_mesh_file(path: Path) -> None:
         if not head.startswith(b"ply") or b"end_header" not in head:
             raise InputError(path, "not a PLY file (no 'ply' magic or no 'end_header' in the header)")
         header = head.split(b"end_header", 1)[0].decode("ascii", errors="replace")
-        if "element vertex" not in header:
+        counts = [line.split() for line in header.splitlines() if line.startswith("element vertex")]
+        if not counts or len(counts[0]) != 3 or not counts[0][2].isdigit():
             raise InputError(path, "PLY header declares no vertices")
-    elif suffix == ".glb":
+        return int(counts[0][2])
+    if suffix == ".glb":
         with open(path, "rb") as f:
             if f.read(4) != b"glTF":
                 raise InputError(path, "not a binary glTF file (no 'glTF' magic)")
+    return None
 
 
 def _view_near_far(v: ds.View) -> tuple[float, float]:
@@ -200,9 +204,12 @@ def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, te
     views = bundle.views()
     src = bundle.source or {}
     mesh = _bundle_mesh(bundle, textured)
-    check_mesh_file(mesh.path)
     name = f"{bundle.method} {src.get('instance', bundle.root.name)}".strip()
     spec = SceneSpec(name=name, source=bundle.root / "bundle.json", meshes=[mesh])
+    if check_mesh_file(mesh.path) == 0:
+        # core writes an empty mesh when the occupancy never crosses the threshold: still a bundle
+        spec.meshes = []
+        spec.warnings.append(f"{mesh.path}: the reconstruction is empty (0 vertices); importing the cameras only")
     if not views:
         return spec
     roots = [bundle.root]
@@ -260,8 +267,9 @@ def read_instance_spec(path: str | os.PathLike[str], want_images: bool = False) 
     mesh = root / ds.MESH
     meshes = []
     warnings = []
-    if mesh.exists():
-        check_mesh_file(mesh)
+    if mesh.exists() and check_mesh_file(mesh) == 0:
+        warnings.append(f"{mesh}: the mesh is empty (0 vertices); importing the cameras only")
+    elif mesh.exists():
         loc, scale, warnings = _instance_loc_scale(root)
         M = np.eye(4)
         M[:3, :3] *= scale

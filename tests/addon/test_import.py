@@ -288,3 +288,18 @@ def test_bundle_images_come_from_the_source_instance(addon, helpers, tmp_path: P
     assert len(cams) == 3
     for cam, v in zip(cams, views, strict=True):
         assert Path(cam.data.background_images[0].image.filepath).resolve() == (inst / v.rgb).resolve()
+
+
+def test_empty_reconstruction_imports_the_cameras_with_a_warning(addon, helpers, tmp_path: Path) -> None:
+    """core writes a 0-vertex mesh.ply when nothing crosses the threshold; that is a valid bundle."""
+    views = helpers.random_views(np.random.default_rng(12), 2, 16, 16)
+    root = helpers.make_bundle(tmp_path / "b", views)
+    (root / "mesh.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 0\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    importers = __import__(f"{addon.__name__}.importers", fromlist=["x"])
+    res = importers.import_bundle(root, bpy.context)
+    assert len(res.cameras) == 2 and res.meshes == []
+    assert any("0 vertices" in w for w in res.warnings)
+    assert bpy.ops.ns.import_bundle(filepath=str(root)) == {"FINISHED"}
