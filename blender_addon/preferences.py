@@ -111,7 +111,10 @@ def datagen_launcher(prefs: NS_AddonPreferences | PrefValues | None = None) -> l
     """The command prefix that runs ``python -m datagen``; append datagen's arguments."""
     prefs = prefs or get_prefs()
     if prefs.python_path:
-        return [_abs(prefs.python_path), "-m", "datagen"]
+        exe = _abs(prefs.python_path)
+        if Path(exe).name.lower().startswith("blender"):  # a Blender binary, not a Python
+            return jobs.blender_script_launcher(exe, EXTENSION_DIR / "datagen" / "blender" / "entry.py")
+        return [exe, "-m", "datagen"]
     if running_as_bpy_module():
         return [sys.executable, "-m", "datagen"]
     # Inside the Blender application sys.executable is the bundled Python, which cannot import
@@ -125,7 +128,7 @@ def core_python(prefs: NS_AddonPreferences | PrefValues | None = None) -> str | 
     prefs = prefs or get_prefs()
     if prefs.core_python_path:
         return _abs(prefs.core_python_path)
-    if prefs.python_path:
+    if prefs.python_path and not Path(_abs(prefs.python_path)).name.lower().startswith("blender"):
         return _abs(prefs.python_path)
     if running_as_bpy_module():
         return sys.executable

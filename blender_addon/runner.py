@@ -69,6 +69,21 @@ def start(slot: str, job: jobs.Job, on_done: OnDone | None = None) -> jobs.Job:
     return job
 
 
+@contextlib.contextmanager
+def _window_context():
+    """Timers run without a window in the context; importers and renders called from one get
+    the first window's (no-op headless, where there is none or it is already set)."""
+    ctx = bpy.context
+    wm = getattr(ctx, "window_manager", None)
+    windows = list(getattr(wm, "windows", []) or [])
+    if getattr(ctx, "window", None) is None and windows and hasattr(ctx, "temp_override"):
+        win = windows[0]
+        with ctx.temp_override(window=win, screen=win.screen, scene=win.scene):
+            yield
+    else:
+        yield
+
+
 def _finish(slot: str) -> None:
     """Run the completion callback once, on the main thread."""
     job = _jobs[slot]
@@ -76,7 +91,8 @@ def _finish(slot: str) -> None:
     if callback is None or job.state != jobs.FINISHED:
         return
     try:
-        msg = callback(job)
+        with _window_context():
+            msg = callback(job)
         _after[slot] = (jobs.FINISHED, msg or "finished")
     except Exception as e:
         traceback.print_exc()
@@ -89,7 +105,8 @@ def poll(slot: str) -> str | None:
     if job is None:
         return None
     if not job.done:
-        job.poll()
+        with _window_context():  # a step job may render or create data
+            job.poll()
         if job.done:
             _finish(slot)
     _sync(slot)

@@ -92,3 +92,29 @@ def test_preferences_draw(addon) -> None:
     log: list = []
     type(prefs).draw(SimpleNamespace(layout=Layout(log), **{k: getattr(prefs, k) for k in ("python_path", "core_python_path", "project_root", "log_dir")}), bpy.context)
     assert [x[1] for x in log if x[0] == "prop"] == ["python_path", "core_python_path", "project_root", "log_dir"]
+
+
+def test_interpreter_resolution(addon) -> None:
+    import sys
+
+    prefs = importlib.import_module(f"{addon.__name__}.preferences")
+    P = prefs.PrefValues
+    # the bpy module: this Python runs datagen and (without a setting) core
+    assert prefs.running_as_bpy_module()
+    assert prefs.datagen_launcher(P()) == [sys.executable, "-m", "datagen"]
+    assert prefs.core_python(P()) == sys.executable
+    assert prefs.datagen_launcher(P(python_path="/envs/bpy/bin/python")) == ["/envs/bpy/bin/python", "-m", "datagen"]
+    assert prefs.core_python(P(python_path="/envs/bpy/bin/python")) == "/envs/bpy/bin/python"
+    assert prefs.core_python(P(python_path="/a/python", core_python_path="/b/python")) == "/b/python"
+    # a Blender binary as the datagen 'Python': datagen's entry script inside it; core needs its own
+    launcher = prefs.datagen_launcher(P(python_path="/opt/blender-4.5/blender"))
+    assert launcher[0] == "/opt/blender-4.5/blender" and launcher[-1] == "--"
+    assert launcher[launcher.index("--python") + 1].endswith("datagen/blender/entry.py")
+    assert prefs.core_python(P(python_path="/opt/blender-4.5/blender")) == sys.executable
+    # children find the extension's datagen first; core jobs the checkout first
+    ext = str(prefs.EXTENSION_DIR)
+    assert prefs.child_pythonpath(P(project_root="/repo")) == [ext, "/repo"]
+    assert prefs.child_pythonpath(P(project_root="/repo"), for_core=True) == ["/repo", ext]
+    # the real preferences are found under the extension's package name
+    assert isinstance(prefs.get_prefs(), prefs.NS_AddonPreferences)
+    assert prefs.ADDON_ID == "bl_ext.user_default.neural_scenes"
