@@ -198,7 +198,7 @@ def write_textured_bundle(
     *,
     max_faces: int = 20_000,
     texture_size: int = 1024,
-    depth_tolerance_px: float = 4.0,
+    depth_tolerance_px: float = 1.0,
     views: list[int] | None = None,
     progress: Any = None,
 ) -> dict[str, Any]:

@@ -236,7 +236,7 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     ex.add_argument("--out", required=True, help="output bundle directory (may be --bundle)")
     ex.add_argument("--max-faces", type=int, default=20_000, help="decimate to this many faces")
     ex.add_argument("--texture-size", type=int, default=1024, help="atlas side in texels")
-    ex.add_argument("--depth-tolerance", type=float, default=4.0,
+    ex.add_argument("--depth-tolerance", type=float, default=1.0,
                     help="visibility tolerance in pixel footprints")
     ex.add_argument("--views", type=int, nargs="+", help="source view indices to bake from")
     ex.add_argument("--progress-lines", action="store_true")
@@ -487,9 +487,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     atomic_write_bytes(out / "metrics.md", metrics_markdown(doc).encode())
     atomic_write_bytes(out / "metrics.json", (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
     m = doc["mean"]
-    print(f"{trained.spec.name} on {args.split} ({len(per)} instances): IoU {m.get('iou'):.4f}, "
-          f"Chamfer-L1 {m.get('chamfer_l1'):.4f}, NC {m.get('normal_consistency') or float('nan'):.4f}, "
-          f"F@1% {m.get('fscore@0.01'):.4f} -> {out / 'metrics.md'}")
+
+    def show(key: str) -> str:
+        return "n/a" if m.get(key) is None else f"{m[key]:.4f}"
+
+    print(f"{trained.spec.name} on {args.split} ({len(per)} instances): IoU {show('iou')}, "
+          f"Chamfer-L1 {show('chamfer_l1')}, NC {show('normal_consistency')}, "
+          f"F@1% {show('fscore@0.01')} -> {out / 'metrics.md'}")
     return 0
 
 

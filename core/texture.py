@@ -353,21 +353,42 @@ class BakeResult:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
+def sample_depth(depth: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Planar depth at continuous pixel coordinates (M,): bilinear where the four surrounding
+    pixel centres all hold foreground depth, else the depth of the pixel containing (x, y)
+    (so a silhouette never blends foreground with the background's 0)."""
+    H, W = depth.shape
+    fx = np.clip(x - 0.5, 0, W - 1)
+    fy = np.clip(y - 0.5, 0, H - 1)
+    x0 = np.minimum(np.floor(fx).astype(np.int64), max(W - 2, 0))
+    y0 = np.minimum(np.floor(fy).astype(np.int64), max(H - 2, 0))
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    ax, ay = fx - x0, fy - y0
+    d00, d01, d10, d11 = depth[y0, x0], depth[y0, x1], depth[y1, x0], depth[y1, x1]
+    bil = (d00 * (1 - ax) + d01 * ax) * (1 - ay) + (d10 * (1 - ax) + d11 * ax) * ay
+    near = depth[np.clip(y.astype(np.int64), 0, H - 1), np.clip(x.astype(np.int64), 0, W - 1)]
+    full = (d00 > 0) & (d01 > 0) & (d10 > 0) & (d11 > 0)
+    return np.where(full, bil, near)
+
+
 def bake_texture(
     mesh: UVMesh,
     views: list[ViewImage],
     size: int = 1024,
-    depth_tolerance_px: float = 4.0,
+    depth_tolerance_px: float = 1.0,
+    slope_tolerance: float = 0.5,
     min_cos: float = 0.1,
     fallback: tuple[float, float, float] = (0.5, 0.5, 0.5),
 ) -> BakeResult:
     """Bake colour from posed views into a ``size``^2 texture (see the module docstring).
 
-    Visibility: a texel point at planar depth z is seen by a view when the view's depth map at
-    the pixel it projects to is within ``depth_tolerance_px`` pixel footprints (z / fx, divided
-    by the cosine of the view angle, which stretches a footprint along a slanted surface) of z,
-    and the surface is within acos(min_cos) of facing the camera. A view without a depth map is
-    tested against this mesh's own depth, rasterised from that view.
+    Visibility: a texel point at planar depth z is seen by a view when the view's depth map,
+    interpolated where it projects (:func:`sample_depth`), is within
+    ``(depth_tolerance_px + slope_tolerance * tan(view angle))`` pixel footprints (z / fx) of z,
+    and the surface is within acos(min_cos) of facing the camera. Loose tolerances let texels
+    hidden just behind a thin occluder (a table top over its apron) take the occluder's colour;
+    tight ones reject visible texels of a reconstruction that misses the true surface. A view
+    without a depth map is tested against this mesh's own depth, rasterised from that view.
     """
     from scipy import ndimage
     from scipy.spatial import cKDTree
@@ -397,11 +418,13 @@ def bake_texture(
         idx = np.flatnonzero(inb)
         if len(idx) == 0:
             continue
-        px = np.minimum(pix[idx, 0].astype(np.int64), view.width - 1)
-        py = np.minimum(pix[idx, 1].astype(np.int64), view.height - 1)
-        d = depth_map[py, px]
+        d = sample_depth(depth_map, pix[idx, 0], pix[idx, 1])
         footprint = z[idx] / float(view.K[0, 0])
-        tol = depth_tolerance_px * footprint / np.maximum(cos[idx], 0.25)
+        # Interpolated depth follows a smooth surface to well within a pixel footprint; what is
+        # left grows with the slant (tan of the view angle) where the surface curves or the
+        # interpolation fell back to the nearest pixel.
+        tan = np.sqrt(np.maximum(1.0 - cos[idx] ** 2, 0.0)) / np.maximum(cos[idx], 0.25)
+        tol = footprint * (depth_tolerance_px + slope_tolerance * tan)
         vis = (d > 0) & (np.abs(z[idx] - d) <= tol)
         idx = idx[vis]
         if len(idx) == 0:
@@ -502,7 +525,7 @@ def texture_mesh(
     views: list[ViewImage],
     max_faces: int = 20_000,
     size: int = 1024,
-    depth_tolerance_px: float = 4.0,
+    depth_tolerance_px: float = 1.0,
 ) -> TexturedMesh:
     """Decimate, unwrap and bake a world-frame mesh from ``views``."""
     t0 = time.perf_counter()

@@ -84,6 +84,8 @@ class TrainConfig:
     grad_clip: clip the global gradient norm to this (None: no clipping).
     threads: torch CPU threads (None: torch's default).
     progress_bar: show a tqdm bar on stderr.
+    max_seconds: stop early, as if ``iterations`` were reached (validate, log, checkpoint), once
+        the run's training time (all sessions, validation included) reaches this (None: no limit).
     """
 
     iterations: int = 10_000
@@ -101,11 +103,14 @@ class TrainConfig:
     grad_clip: float | None = None
     threads: int | None = None
     progress_bar: bool = True
+    max_seconds: float | None = None
 
 
 #: TrainConfig fields that describe the run's environment, not the optimisation: a resumed run
 #: may change them without changing the result.
-RUNTIME_FIELDS = ("iterations", "device", "out", "num_workers", "threads", "progress_bar")
+RUNTIME_FIELDS = (
+    "iterations", "device", "out", "num_workers", "threads", "progress_bar", "max_seconds",
+)
 
 
 def seed_everything(seed: int) -> None:
@@ -167,6 +172,12 @@ class Trainer:
         if train.threads:
             torch.set_num_threads(train.threads)
         self.device = resolve_device(train.device)
+        if self.device.type == "cuda":
+            # cuDNN's autotuner may pick different (and non-deterministic) kernels per run, which
+            # would break exact resume; plain PyTorch ops are deterministic on CUDA otherwise,
+            # up to atomics in scatter-style kernels that some methods use.
+            torch.backends.cudnn.benchmark = False
+            torch.backends.cudnn.deterministic = True
 
         if checkpoint is None:
             seed_everything(train.seed)
@@ -332,8 +343,11 @@ class Trainer:
         total = tc.iterations
         kill_at = os.environ.get(KILL_ENV)
         kill_at_it = int(kill_at) if kill_at else None
+        stop = total
+        if tc.max_seconds is not None and self.elapsed >= tc.max_seconds:
+            stop = start  # the budget was spent before this session
         sampler = StreamBatchSampler(
-            len(self.datasets["train"]), int(tc.batch_size or 1), tc.seed, start, total
+            len(self.datasets["train"]), int(tc.batch_size or 1), tc.seed, start, stop
         )
         # A DataLoader without its own generator draws its worker base seed from the global
         # torch RNG, which would make a resumed run's RNG stream differ from an uninterrupted one.
@@ -369,7 +383,8 @@ class Trainer:
                 self.elapsed = elapsed0 + time.perf_counter() - session_start
                 self._accumulate({"loss": float(loss.detach()), **stats})
                 bar.update(1)
-                last = it == total
+                out_of_time = tc.max_seconds is not None and self.elapsed >= tc.max_seconds
+                last = it == total or out_of_time
                 record: dict[str, Any] | None = None
                 if (tc.log_every and it % tc.log_every == 0) or last:
                     record = self._flush_accumulator()
@@ -391,9 +406,11 @@ class Trainer:
                     self._plot()
                     if kill_at_it == it:
                         os.kill(os.getpid(), signal.SIGKILL)
+                if out_of_time:
+                    break
         finally:
             bar.close()
-        if start == total:  # nothing to do (resumed a finished run): still leave a curve
+        if start == stop:  # nothing to do (resumed a finished run): still leave a curve
             self._plot()
         session = time.perf_counter() - session_start
         return {

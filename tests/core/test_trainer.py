@@ -254,3 +254,14 @@ def test_non_finite_loss_stops_training(synthetic_dataset: Path, tmp_path: Path)
     with pytest.raises(TrainingError, match="loss became nan at iteration 1"):
         t.fit()
     assert not (tmp_path / ck.LAST).exists()
+
+
+def test_time_budget_stops_with_a_checkpoint(synthetic_dataset: Path, tmp_path: Path) -> None:
+    d = ds.Dataset(synthetic_dataset)
+    t = Trainer("scripted-test", d, TrainConfig(iterations=1000, max_seconds=1e-9, out=str(tmp_path),
+                                                progress_bar=False, validate_every=0),
+                ScriptedConfig())
+    summary = t.fit()
+    assert summary["iterations"] == 1  # one step, then the (tiny) budget is spent
+    assert ck.load_checkpoint(tmp_path / ck.LAST)["iteration"] == 1
+    assert t.fit()["iterations"] == 1  # a spent budget trains no further
