@@ -201,6 +201,7 @@ def write_textured_bundle(
     depth_tolerance_px: float = 1.0,
     views: list[int] | None = None,
     progress: Any = None,
+    visibility: str = "dataset",
 ) -> dict[str, Any]:
     """Texture a bundle's world-frame mesh from its source instance's views (see
     :mod:`core.texture`) and write a new bundle at ``out_dir``: the original files plus
@@ -232,7 +233,8 @@ def write_textured_bundle(
     if progress:
         progress(1, 3, f"unwrapping and baking {len(mesh.faces)} faces")
     textured = texture_mesh(mesh.vertices, mesh.faces, images, max_faces=max_faces,
-                            size=texture_size, depth_tolerance_px=depth_tolerance_px)
+                            size=texture_size, depth_tolerance_px=depth_tolerance_px,
+                            visibility=visibility)
     # Read everything the new bundle copies before writing: out_dir may be the source bundle.
     kept = {k: rel for k, rel in bundle.files.items() if k not in TEXTURED_KEYS}
     data = {rel: (bundle.root / rel).read_bytes() for rel in kept.values()}
@@ -251,6 +253,7 @@ def write_textured_bundle(
             "coverage": textured.bake.stats.get("coverage"),
             "seconds": textured.seconds,
             "depth_tolerance_px": depth_tolerance_px,
+            "visibility": visibility,
         })
         doc["versions"] = versions(("xatlas", "fast_simplification"))
         write_bundle_json(tmp, doc)

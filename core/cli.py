@@ -238,6 +238,9 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     ex.add_argument("--texture-size", type=int, default=1024, help="atlas side in texels")
     ex.add_argument("--depth-tolerance", type=float, default=1.0,
                     help="visibility tolerance in pixel footprints")
+    ex.add_argument("--visibility", choices=("dataset", "mesh"), default="dataset",
+                    help="depth maps for the visibility test: the dataset's (default) or the "
+                    "mesh's own (for reconstructions far from the true surface)")
     ex.add_argument("--views", type=int, nargs="+", help="source view indices to bake from")
     ex.add_argument("--progress-lines", action="store_true")
     return parser
@@ -507,6 +510,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     result = write_textured_bundle(
         bundle, dataset, args.out, max_faces=args.max_faces, texture_size=args.texture_size,
         depth_tolerance_px=args.depth_tolerance, views=args.views, progress=progress,
+        visibility=args.visibility,
     )
     print(f"textured {result['faces']} faces ({result['coverage'] * 100:.1f}% of texels seen) "
           f"in {result['seconds']['total']:.1f} s -> {args.out}")

@@ -379,6 +379,7 @@ def bake_texture(
     slope_tolerance: float = 0.5,
     min_cos: float = 0.1,
     fallback: tuple[float, float, float] = (0.5, 0.5, 0.5),
+    visibility: str = "dataset",
 ) -> BakeResult:
     """Bake colour from posed views into a ``size``^2 texture (see the module docstring).
 
@@ -389,10 +390,16 @@ def bake_texture(
     hidden just behind a thin occluder (a table top over its apron) take the occluder's colour;
     tight ones reject visible texels of a reconstruction that misses the true surface. A view
     without a depth map is tested against this mesh's own depth, rasterised from that view.
+
+    visibility: "dataset" (the views' depth maps, falling back to the mesh's own depth where a
+    view has none) or "mesh" (always the mesh's own depth: for reconstructions that miss the
+    true surface by more than the tolerance, so the dataset's depth would reject most texels).
     """
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
+    if visibility not in ("dataset", "mesh"):
+        raise ValueError(f"visibility must be 'dataset' or 'mesh', got {visibility!r}")
     S = int(size)
     uv = mesh.uv
     tri_xy = np.stack([uv[:, 0] * S, (1.0 - uv[:, 1]) * S], axis=1)[mesh.faces]
@@ -404,7 +411,7 @@ def bake_texture(
     wsum = np.zeros(len(points))
     used = 0
     for view in views:
-        depth_map = view.depth
+        depth_map = view.depth if visibility == "dataset" else None
         if depth_map is None:
             depth_map = rasterize_mesh(mesh.vertices, mesh.faces, view.K, view.c2w, view.width,
                                        view.height).depth
@@ -526,14 +533,16 @@ def texture_mesh(
     max_faces: int = 20_000,
     size: int = 1024,
     depth_tolerance_px: float = 1.0,
+    visibility: str = "dataset",
 ) -> TexturedMesh:
-    """Decimate, unwrap and bake a world-frame mesh from ``views``."""
+    """Decimate, unwrap and bake a world-frame mesh from ``views`` (see :func:`bake_texture`)."""
     t0 = time.perf_counter()
     v, f = decimate(vertices, faces, max_faces)
     t1 = time.perf_counter()
     uvmesh = unwrap(v, f, resolution=size)
     t2 = time.perf_counter()
-    bake = bake_texture(uvmesh, views, size=size, depth_tolerance_px=depth_tolerance_px)
+    bake = bake_texture(uvmesh, views, size=size, depth_tolerance_px=depth_tolerance_px,
+                        visibility=visibility)
     t3 = time.perf_counter()
     return TexturedMesh(
         uvmesh, bake, {"decimate": t1 - t0, "unwrap": t2 - t1, "bake": t3 - t2, "total": t3 - t0},

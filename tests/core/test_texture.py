@@ -123,12 +123,16 @@ def test_baked_ground_truth_reproduces_held_out_views(synth, box_world) -> None:
 
 def test_views_without_depth_use_the_mesh_own_depth(synth, box_world) -> None:
     train = _views(synth, box_world, 8, 0.5, 0.0) + _views(synth, box_world, 8, -0.3, 0.4)
+    uvm = unwrap(box_world.vertices, box_world.faces, resolution=128)
+    own = bake_texture(uvm, train, size=128, visibility="mesh")  # depth maps ignored
     for v in train:
         v.depth = None
-    uvm = unwrap(box_world.vertices, box_world.faces, resolution=128)
     bake = bake_texture(uvm, train, size=128)
+    np.testing.assert_array_equal(bake.texture, own.texture)
     scores = _heldout_psnr(uvm, bake.texture, _views(synth, box_world, 2, 0.1, 0.9))
     assert min(scores) >= 25.0, scores
+    with pytest.raises(ValueError, match="visibility"):
+        bake_texture(uvm, train, size=16, visibility="xray")
 
 
 def test_decimate_and_unwrap(box_world) -> None:
