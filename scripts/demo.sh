@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The main job, end to end on built-in defaults (README, first command):
+#   1. set up the environments                         (scripts/setup.sh)
+#   2. render a small procedural dataset with Blender   (python -m datagen render)
+#   3. write its contact sheet and turntables           (python -m datagen preview)
+#   4. train the Occupancy Networks baseline briefly    (python -m core train onet)
+#   5. reconstruct the test split into bundles          (python -m core reconstruct)
+#   6. evaluate them                                    (python -m core eval)
+#   7. import the bundles and their cameras into Blender, save a .blend and render it (the add-on)
+# Rerunning resumes: finished renders are kept, training continues from its checkpoint.
+# Everything lands in out/demo (override with NS_DEMO_OUT); the pictures are listed at the end.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+NS_SKIP_BPY5=1 bash scripts/setup.sh
+py=.venv/bin/python
+out="${NS_DEMO_OUT:-out/demo}"
+train_seconds="${NS_DEMO_TRAIN_SECONDS:-240}"
+mkdir -p "$out"
+
+step() { printf '\n=== %s\n' "$*"; }
+
+step "1/6 render the dataset ($out/dataset)"
+$py -m datagen render "$out/dataset" --classes chair,table,mug,lamp --instances 4 --seed 0
+
+step "2/6 contact sheet and turntables"
+$py -m datagen preview "$out/dataset"
+
+step "3/6 train ONet for about ${train_seconds}s"
+resume=()
+[ -f "$out/onet/checkpoint.pt" ] && resume=(--resume)
+$py -m core train onet --dataset "$out/dataset" --out "$out/onet" "${resume[@]}" \
+  --iterations 100000 --max-seconds "$train_seconds" --validate-every 250 --checkpoint-every 250 \
+  --batch-size 16 --val-points 20000
+
+step "4/6 reconstruct the test split"
+rm -rf "$out/bundles"
+$py -m core reconstruct --checkpoint "$out/onet/model_best.pt" --dataset "$out/dataset" --split test \
+  --out "$out/bundles"
+
+step "5/6 evaluate"
+$py -m core eval --checkpoint "$out/onet/model_best.pt" --dataset "$out/dataset" --split test \
+  --out "$out/eval"
+
+step "6/6 import into Blender: scene.blend and scene.png"
+mapfile -t bundles < <(find "$out/bundles" -name bundle.json -printf '%h\n' | sort)
+$py blender_addon/cli.py export-scene "${bundles[@]}" --blend "$out/scene.blend" --png "$out/scene.png"
+
+step "done: the pictures"
+for f in "$out"/dataset/preview/contact_sheet.png "$out"/onet/*.png "$out"/bundles/*/*/preview.png \
+         "$out"/scene.png; do
+  [ -f "$f" ] && echo "  $f"
+done
+echo "  metrics: $out/eval/metrics.md"
