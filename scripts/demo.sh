@@ -15,13 +15,13 @@ cd "$root"
 NS_SKIP_BPY5=1 bash scripts/setup.sh
 py=.venv/bin/python
 out="${NS_DEMO_OUT:-out/demo}"
-train_seconds="${NS_DEMO_TRAIN_SECONDS:-240}"
+train_seconds="${NS_DEMO_TRAIN_SECONDS:-180}"
 mkdir -p "$out"
 
 step() { printf '\n=== %s\n' "$*"; }
 
 step "1/6 render the dataset ($out/dataset)"
-$py -m datagen render "$out/dataset" --classes chair,table,mug,lamp --instances 4 --seed 0
+$py -m datagen render "$out/dataset" --classes chair,table,mug,lamp --instances 6 --views 16 --seed 0
 
 step "2/6 contact sheet and turntables"
 $py -m datagen preview "$out/dataset"
@@ -30,8 +30,10 @@ step "3/6 train ONet for about ${train_seconds}s"
 resume=()
 [ -f "$out/onet/checkpoint.pt" ] && resume=(--resume)
 $py -m core train onet --dataset "$out/dataset" --out "$out/onet" "${resume[@]}" \
-  --iterations 100000 --max-seconds "$train_seconds" --validate-every 250 --checkpoint-every 250 \
-  --batch-size 16 --val-points 20000
+  --iterations 100000 --max-seconds "$train_seconds" --validate-every 200 --checkpoint-every 200 \
+  --val-points 20000 \
+  --batch-size 16 --lr 1e-3 --c-dim 128 --encoder-hidden 128 --decoder-hidden 128 --n-points 1024
+# (a CPU-sized ONet: the paper's c_dim 512 / hidden 512 runs at ~0.3 it/s on 2 cores; see BENCHMARKS.md)
 
 step "4/6 reconstruct the test split"
 rm -rf "$out/bundles"

@@ -42,7 +42,9 @@ class ONetConfig:
     lr: float = 1e-4
     batch_size: int = 64
     n_points: int = 2048  # query points per shape ("points_subsample")
-    n_inputs: int = 300  # input surface points per shape ("pointcloud_n")
+    # The ONet paper fed 300 points; ConvONet's comparison (and issue 4) use 3,000 noisy points for
+    # every method, so the baseline sees the same input as the methods measured against it.
+    n_inputs: int = 3000  # input surface points per shape ("pointcloud_n")
     input_noise: float = 0.005  # std of Gaussian noise on input points, object-frame units
     # Evaluation and extraction
     threshold: float = 0.2  # occupancy probability at the surface
