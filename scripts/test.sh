@@ -22,7 +22,9 @@ run() {  # run LABEL CMD...
   if [ $rc -ne 0 ]; then echo "=== FAILED ($rc): $*"; status=1; fi
 }
 run "Blender side, bpy 4.5" .venv/bin/python -m pytest -q tests/datagen tests/addon "$@"
-run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q tests/datagen tests/addon "$@"
+# The bpy 5.0 venv has no torch; add-on tests that launch `python -m core` use the main venv's.
+NS_TORCH_PYTHON="$root/.venv/bin/python" \
+  run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q tests/datagen tests/addon "$@"
 run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
 run "ruff" .venv/bin/ruff check .
 exit $status

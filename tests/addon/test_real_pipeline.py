@@ -1,8 +1,10 @@
 """End to end with the real CLIs, driven from the add-on: ``python -m datagen render`` (operator)
 -> ``python -m core train`` (a 2-iteration ONet, plain subprocess) -> ``python -m core
 reconstruct`` (operator) -> the bundle imported, its cameras exact and its images found in the
-source instance. Needs torch in the test interpreter's environment (the main venv); skipped with
-the bpy-5.0 venv, which has none."""
+source instance. core runs in an interpreter with torch: the test interpreter itself (the main
+venv) or, under bpy 5.0 (whose venv has no torch), the one named by ``NS_TORCH_PYTHON``, which
+scripts/test.sh sets to the main venv, as a user points the add-on's "core Python" preference at
+a torch environment."""
 
 from __future__ import annotations
 
@@ -23,11 +25,14 @@ from datagen.dataset import Dataset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
-pytestmark = pytest.mark.skipif(
-    importlib.util.find_spec("torch") is None or not (ROOT / "core" / "cli.py").is_file()
-    or not (ROOT / "datagen" / "cli.py").is_file(),
-    reason="needs torch and the datagen/core command lines",
-)
+
+def torch_python() -> str:
+    if importlib.util.find_spec("torch") is not None:
+        return sys.executable
+    named = os.environ.get("NS_TORCH_PYTHON")
+    if not named:
+        pytest.fail("no torch here: set NS_TORCH_PYTHON to a Python with torch (scripts/test.sh does)")
+    return named
 
 TINY_ONET = [
     "--c-dim", "16", "--encoder-hidden", "16", "--decoder-hidden", "16", "--n-points", "256",
@@ -38,6 +43,8 @@ TINY_ONET = [
 def test_render_train_reconstruct_import(addon, addon_prefs, tmp_path: Path) -> None:
     addon_prefs.log_dir = str(tmp_path / "logs")
     addon_prefs.project_root = str(ROOT)  # core is not in the extension: the checkout provides it
+    core_py = torch_python()
+    addon_prefs.core_python_path = core_py
     ds_dir = tmp_path / "ds"
     assert bpy.ops.ns.render_dataset(
         out=str(ds_dir), classes="chair", instances=1, views=2, resolution=32, samples=1, mode="WAIT", timeout=80
@@ -47,7 +54,7 @@ def test_render_train_reconstruct_import(addon, addon_prefs, tmp_path: Path) -> 
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     train = subprocess.run(
-        [sys.executable, "-m", "core", "train", "onet", "--dataset", str(ds_dir), "--out", str(run),
+        [core_py, "-m", "core", "train", "onet", "--dataset", str(ds_dir), "--out", str(run),
          "--iterations", "2", "--validate-every", "2", "--checkpoint-every", "2", "--val-points", "500",
          "--no-progress-bar", *TINY_ONET],
         capture_output=True, text=True, timeout=80, env=env,

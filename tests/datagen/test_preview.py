@@ -147,7 +147,7 @@ def test_normal_map_axes() -> None:
 
 
 def test_colormap_close_to_viridis() -> None:
-    matplotlib = pytest.importorskip("matplotlib")  # absent in .venv-bpy5, on purpose
+    import matplotlib  # a test-only dependency in both venvs (datagen itself never imports it)
     t = np.linspace(0, 1, 257)
     ref = matplotlib.colormaps["viridis"](t)[:, :3]
     assert np.abs(pv.colormap(t) - ref).max() < 0.025
