@@ -57,7 +57,9 @@ def test_layer_shapes_and_identity_init() -> None:
 def test_default_config_is_the_papers() -> None:
     cfg = ONetConfig()
     assert (cfg.c_dim, cfg.encoder_hidden, cfg.decoder_hidden, cfg.n_blocks) == (512, 512, 256, 5)
-    assert (cfg.lr, cfg.batch_size, cfg.n_points, cfg.n_inputs) == (1e-4, 64, 2048, 300)
+    assert (cfg.lr, cfg.batch_size, cfg.n_points) == (1e-4, 64, 2048)
+    # Inputs as in ConvONet's comparison (3,000 noisy points), not the ONet paper's 300.
+    assert (cfg.n_inputs, cfg.input_noise) == (3000, 0.005)
     assert (cfg.threshold, cfg.resolution0, cfg.upsampling_steps) == (0.2, 32, 2)
     assert cfg.box_size == pytest.approx(1.1)
     model = ONet(cfg)
