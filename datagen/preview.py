@@ -32,6 +32,7 @@ import numpy as np
 
 from . import conventions as cv
 from .dataset import Dataset, Instance, atomic_write_bytes, composite
+from .raster import rasterize_mesh
 
 PAD = 2  # pixels between tiles and around the sheet
 LABEL_H = 14  # label band above each row
@@ -107,84 +108,18 @@ def checkerboard(height: int, width: int, square: int = 8) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# A small z-buffer rasteriser
-
-
-_CHUNK = 1 << 21  # candidate pixels processed at once (bounds memory for large triangles)
-
-
-def _nearest(pix: np.ndarray, z: np.ndarray, face: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Per pixel, the candidate with the smallest depth (ties: the lowest candidate index)."""
-    order = np.lexsort((z, pix))  # stable: sorted by pixel, then depth
-    p = pix[order]
-    first = np.ones(len(p), bool)
-    first[1:] = p[1:] != p[:-1]
-    keep = order[first]
-    return pix[keep], z[keep], face[keep]
+# Rasterisation: datagen.raster
 
 
 def rasterize(
     vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Z-buffer rasterisation of a triangle mesh through a pinhole camera.
-
-    vertices (V, 3) world, faces (F, 3) int, K (3, 3) and c2w (4, 4) OpenCV in the project's
-    conventions. Pixels are sampled at their centres (i + 0.5, j + 0.5). Returns ``(depth, face)``:
-    (H, W) planar depth (0 = background), perspective-correct, and (H, W) int64 index of the
-    visible face (-1 = background). Triangles with a vertex behind the camera are skipped (no
-    near-plane clipping: this is for previews with the camera outside the object).
+    """Z-buffer rasterisation of a triangle mesh (vertices (V, 3) world, faces (F, 3)) through an
+    OpenCV camera. Returns ``(depth, face)``: (H, W) planar depth (0 = background) and (H, W)
+    int64 index of the visible face (-1 = background). A view of :func:`datagen.raster.rasterize_mesh`.
     """
-    faces = np.asarray(faces, dtype=np.int64)
-    uv, z = cv.project(np.asarray(vertices, dtype=np.float64), K, c2w)
-    tri_uv, tri_z = uv[faces], z[faces]  # (F, 3, 2), (F, 3)
-    p0, p1, p2 = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
-    area = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (
-        p2[:, 0] - p0[:, 0]
-    )
-    lo, hi = tri_uv.min(axis=1), tri_uv.max(axis=1)
-    # pixel i is covered when its centre i + 0.5 lies in [lo, hi]
-    x0 = np.maximum(np.ceil(lo[:, 0] - 0.5), 0)
-    x1 = np.minimum(np.floor(hi[:, 0] - 0.5), width - 1)
-    y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), 0)
-    y1 = np.minimum(np.floor(hi[:, 1] - 0.5), height - 1)
-    ok = (tri_z.min(axis=1) > 1e-9) & (np.abs(area) > 1e-12) & (x1 >= x0) & (y1 >= y0)
-    ok &= np.all(np.isfinite(tri_uv), axis=(1, 2))
-    idx = np.nonzero(ok)[0]
-    x0, y0 = x0[idx].astype(np.int64), y0[idx].astype(np.int64)
-    nx = x1[idx].astype(np.int64) - x0 + 1
-    ny = y1[idx].astype(np.int64) - y0 + 1
-    counts = nx * ny
-    found: list[tuple[np.ndarray, ...]] = []
-    start = 0
-    ends = np.cumsum(counts)
-    while start < len(idx):
-        # the largest run of triangles whose candidates fit in one chunk (at least one triangle)
-        base = ends[start - 1] if start else 0
-        stop = max(start + 1, int(np.searchsorted(ends, base + _CHUNK, side="right")))
-        sel = slice(start, stop)
-        c = counts[sel]
-        t = np.repeat(np.arange(start, stop), c)  # triangle (in idx) of each candidate
-        local = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
-        px = x0[t] + local % nx[t]
-        py = y0[t] + local // nx[t]
-        f = idx[t]
-        cx, cy = px + 0.5, py + 0.5
-        a, b, d = p0[f], p1[f], p2[f]
-        w0 = ((b[:, 0] - cx) * (d[:, 1] - cy) - (b[:, 1] - cy) * (d[:, 0] - cx)) / area[f]
-        w1 = ((d[:, 0] - cx) * (a[:, 1] - cy) - (d[:, 1] - cy) * (a[:, 0] - cx)) / area[f]
-        w2 = 1.0 - w0 - w1
-        eps = -1e-9  # shared edges: a pixel centre exactly on an edge belongs to both triangles
-        inside = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
-        zf = tri_z[f[inside]]
-        inv = w0[inside] / zf[:, 0] + w1[inside] / zf[:, 1] + w2[inside] / zf[:, 2]
-        found.append(_nearest(py[inside] * width + px[inside], 1.0 / inv, f[inside]))
-        start = stop
-    depth = np.zeros(height * width)
-    face = np.full(height * width, -1, np.int64)
-    if found:
-        pix, zz, ff = _nearest(*(np.concatenate(parts) for parts in zip(*found, strict=True)))
-        depth[pix], face[pix] = zz, ff
-    return depth.reshape(height, width), face.reshape(height, width)
+    r = rasterize_mesh(vertices, faces, K, c2w, width, height)
+    return r.depth, r.face
 
 
 def _bounding_sphere(vertices: np.ndarray) -> tuple[np.ndarray, float]:
