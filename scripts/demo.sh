@@ -30,7 +30,7 @@ step "3/6 train ONet for about ${train_seconds}s"
 resume=()
 [ -f "$out/onet/checkpoint.pt" ] && resume=(--resume)
 $py -m core train onet --dataset "$out/dataset" --out "$out/onet" "${resume[@]}" \
-  --iterations 100000 --max-seconds "$train_seconds" --validate-every 200 --checkpoint-every 200 \
+  --iterations 100000 --max-seconds "$train_seconds" --validate-every 50 --checkpoint-every 50 \
   --val-points 20000 \
   --batch-size 16 --lr 1e-3 --c-dim 128 --encoder-hidden 128 --decoder-hidden 128 --n-points 1024
 # (a CPU-sized ONet: the paper's c_dim 512 / hidden 512 runs at ~0.3 it/s on 2 cores; see BENCHMARKS.md)
