@@ -7,6 +7,7 @@
 #   5. reconstruct the test split into bundles          (python -m core reconstruct)
 #   6. evaluate them                                    (python -m core eval)
 #   7. import the bundles and their cameras into Blender, save a .blend and render it (the add-on)
+# Same seed, same result: a fixed iteration count (not a time budget) keeps the run reproducible.
 # Rerunning resumes: finished renders are kept, training continues from its checkpoint.
 # Everything lands in out/demo (override with NS_DEMO_OUT); the pictures are listed at the end.
 set -euo pipefail
@@ -15,7 +16,7 @@ cd "$root"
 NS_SKIP_BPY5=1 bash scripts/setup.sh
 py=.venv/bin/python
 out="${NS_DEMO_OUT:-out/demo}"
-train_seconds="${NS_DEMO_TRAIN_SECONDS:-180}"
+iterations="${NS_DEMO_ITERATIONS:-200}"
 mkdir -p "$out"
 
 step() { printf '\n=== %s\n' "$*"; }
@@ -26,11 +27,11 @@ $py -m datagen render "$out/dataset" --classes chair,table,mug,lamp --instances 
 step "2/6 contact sheet and turntables"
 $py -m datagen preview "$out/dataset"
 
-step "3/6 train ONet for about ${train_seconds}s"
+step "3/6 train ONet for $iterations iterations (about 3 minutes)"
 resume=()
 [ -f "$out/onet/checkpoint.pt" ] && resume=(--resume)
 $py -m core train onet --dataset "$out/dataset" --out "$out/onet" "${resume[@]}" \
-  --iterations 100000 --max-seconds "$train_seconds" --validate-every 50 --checkpoint-every 50 \
+  --iterations "$iterations" --validate-every 50 --checkpoint-every 50 \
   --val-points 20000 \
   --batch-size 16 --lr 1e-3 --c-dim 128 --encoder-hidden 128 --decoder-hidden 128 --n-points 1024
 # (a CPU-sized ONet: the paper's c_dim 512 / hidden 512 runs at ~0.3 it/s on 2 cores; see BENCHMARKS.md)
