@@ -26,13 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from datagen.bundle import bundle_json, write_bundle_json
+from datagen.bundle import bundle_json, is_bundle_dir, write_bundle_json
 from datagen.dataset import (
     Dataset,
     Instance,
     View,
     atomic_instance_dir,
     atomic_write_bytes,
+    check_replaceable,
     composite,
     write_cameras,
 )
@@ -125,6 +126,13 @@ def source_views(instance: Instance) -> list[View]:
     ]
 
 
+def check_bundle_out(out_dir: str | os.PathLike[str], dataset: Dataset | None = None) -> Path:
+    """``out_dir`` as a Path if a bundle may be written there: new, empty, or a bundle of ours,
+    and neither inside nor around ``dataset``; else :class:`datagen.dataset.OutputError`."""
+    inputs = (dataset.root,) if dataset is not None else ()
+    return check_replaceable(out_dir, is_bundle_dir, "reconstruction bundle", inputs=inputs)
+
+
 def write_bundle(
     out_dir: str | os.PathLike[str],
     *,
@@ -147,12 +155,12 @@ def write_bundle(
     from the instance's points.npz). metrics/config/extras: plain values (NaN becomes null).
     views: optional rendered images written to ``views/<name>.png``. extra_files: more files
     (relative path -> bytes) listed under their stem in ``files``. An existing ``out_dir`` is
-    replaced only once the new bundle is complete.
+    replaced only when it is a bundle (:func:`check_bundle_out`), once the new one is complete.
     """
+    out_dir = check_bundle_out(out_dir, dataset)
     pts = instance.load_points()
     world = to_world(mesh, pts.loc, pts.scale)
-    out_dir = Path(out_dir)
-    with atomic_instance_dir(out_dir) as tmp:
+    with atomic_instance_dir(out_dir, is_bundle_dir, "reconstruction bundle") as tmp:
         files: dict[str, str] = {"mesh": MESH, "cameras": CAMERAS}
         atomic_write_bytes(tmp / MESH, world.export(file_type="ply"))
         write_cameras(tmp / CAMERAS, source_views(instance), extra={"source_instance": instance.id})
@@ -215,6 +223,7 @@ def write_textured_bundle(
     from core.texture import load_view_images, texture_mesh, write_textured
     from datagen.dataset import DatasetError
 
+    out_dir = check_bundle_out(out_dir, dataset)
     instance_id = bundle.source.get("instance")
     if not instance_id:
         raise DatasetError(bundle.root / "bundle.json", "source.instance is missing; cannot find the views")
@@ -237,8 +246,8 @@ def write_textured_bundle(
                             visibility=visibility)
     # Read everything the new bundle copies before writing: out_dir may be the source bundle.
     kept = {k: rel for k, rel in bundle.files.items() if k not in TEXTURED_KEYS}
-    data = {rel: (bundle.root / rel).read_bytes() for rel in kept.values()}
-    with atomic_instance_dir(out_dir) as tmp:
+    data = {rel: bundle.file(k).read_bytes() for k, rel in kept.items()}
+    with atomic_instance_dir(out_dir, is_bundle_dir, "reconstruction bundle") as tmp:
         for rel, content in data.items():
             atomic_write_bytes(tmp / rel, content)
         files = {**kept, **write_textured(textured.mesh, textured.bake.texture, tmp)}

@@ -21,7 +21,10 @@ stored as plain dicts, never as pickled dataclasses)::
     versions        datagen.provenance.versions() when written
 
 Writes are atomic (temporary file in the same directory, fsync, rename): a kill at any moment
-leaves either the previous checkpoint or the new one, never a torn file.
+leaves either the previous checkpoint or the new one, never a torn file. What a kill during a
+write does leave is the temporary file, ``.tmp-*.pt`` beside the checkpoint (as large as one);
+the trainer deletes those (:func:`remove_stale_temporaries`) when a run starts or resumes.
+Checkpoints and their temporaries get the mode a plain ``open`` gives (0666 & ~umask).
 """
 
 from __future__ import annotations
@@ -29,11 +32,12 @@ from __future__ import annotations
 import contextlib
 import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from datagen.dataset import TMP_PREFIX, make_temp_file
 
 # torch is imported inside the functions, so that `import core.cli` (and --help) stays cheap.
 
@@ -44,6 +48,8 @@ KINDS = ("last", "best")
 
 LAST = "checkpoint.pt"
 BEST = "model_best.pt"
+#: The temporary files :func:`save_checkpoint` writes before its rename: ``.tmp-<random>.pt``.
+TMP_SUFFIX = ".pt"
 
 _REQUIRED = ("method", "iteration", "model", "train_config", "method_config")
 
@@ -102,7 +108,7 @@ def save_checkpoint(path: str | os.PathLike[str], checkpoint: dict[str, Any]) ->
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **checkpoint}
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=path.parent)
+    fd, tmp = make_temp_file(path.parent, prefix=TMP_PREFIX, suffix=TMP_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(doc, f)
@@ -113,6 +119,24 @@ def save_checkpoint(path: str | os.PathLike[str], checkpoint: dict[str, Any]) ->
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def remove_stale_temporaries(directory: str | os.PathLike[str]) -> list[Path]:
+    """Delete the ``.tmp-*.pt`` files that saves killed mid-write left in ``directory``.
+
+    Only regular files with exactly that name pattern go (not folders, links or anything else):
+    call it only when no other process is saving checkpoints into ``directory``. Returns them.
+    """
+    directory = Path(directory)
+    removed: list[Path] = []
+    if not directory.is_dir():
+        return removed
+    for p in sorted(directory.glob(f"{TMP_PREFIX}*{TMP_SUFFIX}")):
+        if p.is_file() and not p.is_symlink():
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                removed.append(p)
+    return removed
 
 
 def load_checkpoint(

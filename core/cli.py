@@ -109,9 +109,58 @@ def add_config_options(
         else:
             parser.add_argument(
                 flag, dest=prefix + name, default=argparse.SUPPRESS, metavar=name.upper(),
-                type=lambda s, tp=tp, flag=flag: parse_value(tp, s, flag),
+                type=_option_type(cls, name, tp, flag),
                 help=f"{cls.__name__}.{name}{shown}" + (" ('none' allowed)" if optional else ""),
             )
+
+
+def _option_type(cls: type, name: str, tp: Any, flag: str) -> Callable[[str], Any]:
+    """An argparse ``type`` that parses a field's value and checks its bounds at parse time
+    (argparse shows an ArgumentTypeError's message as is, and exits with status 2)."""
+
+    from core.registry import check_value
+
+    def parse(text: str) -> Any:
+        try:
+            value = parse_value(tp, text, flag)
+        except CLIError as e:
+            raise argparse.ArgumentTypeError(str(e).removeprefix(f"option {flag}: ")) from None
+        problem = check_value(cls, name, value)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return value
+
+    return parse
+
+
+def checked_value(cls: type, name: str, value: Any, label: str) -> Any:
+    """``value`` if it fits field ``name`` of ``cls`` (finite, within its bounds), else CLIError."""
+    from core.registry import check_value
+
+    problem = check_value(cls, name, value)
+    if problem:
+        raise CLIError(f"option {label}: {problem}")
+    return value
+
+
+def _number(kind: type, *, ge: float | None = None, gt: float | None = None,
+            le: float | None = None) -> Callable[[str], Any]:
+    """An argparse ``type`` for a plain int/float option with bounds (NaN and inf refused)."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a valid {kind.__name__}") from None
+        if value != value or value in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        for limit, ok, op in ((ge, lambda: value >= ge, ">="), (gt, lambda: value > gt, ">"),
+                              (le, lambda: value <= le, "<=")):
+            if limit is not None and not ok():
+                raise argparse.ArgumentTypeError(f"must be {op} {limit}, got {text}")
+        return value
+
+    return parse
 
 
 def given(ns: argparse.Namespace, prefix: str) -> dict[str, Any]:
@@ -133,9 +182,9 @@ def split_options(pairs: Sequence[str], spec: Any) -> tuple[dict[str, Any], dict
         if not sep:
             raise CLIError(f"--option {pair!r}: expected KEY=VALUE")
         if key in option_fields:
-            options[key] = parse_value(option_fields[key], value, key)
+            options[key] = checked_value(spec.options_cls, key, parse_value(option_fields[key], value, key), key)
         elif key in config_fields:
-            config[key] = parse_value(config_fields[key], value, key)
+            config[key] = checked_value(spec.config_cls, key, parse_value(config_fields[key], value, key), key)
         else:
             known = sorted(set(config_fields) | set(option_fields))
             raise CLIError(f"--option {key!r}: method {spec.name!r} knows {', '.join(known)}")
@@ -208,8 +257,10 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     which.add_argument("--split", choices=("train", "val", "test"))
     rec.add_argument("--out", required=True, help="bundle directory (see above)")
     rec.add_argument("--no-metrics", action="store_true", help="skip metrics (bundle.json metrics {})")
-    rec.add_argument("--preview-view", type=int, default=0, help="source view of preview.png")
-    rec.add_argument("--n-samples", type=int, default=100_000, help="mesh samples for metrics")
+    rec.add_argument("--preview-view", type=_number(int, ge=0), default=0,
+                     help="source view of preview.png")
+    rec.add_argument("--n-samples", type=_number(int, ge=1), default=100_000,
+                     help="mesh samples for metrics")
 
     ev = sub.add_parser(
         "eval", help="evaluate a checkpoint on a split (metrics.md, metrics.json)",
@@ -220,8 +271,10 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     _checkpoint_args(ev)
     ev.add_argument("--split", default="test", choices=("train", "val", "test"))
     ev.add_argument("--out", required=True, help="directory for metrics.json and metrics.md")
-    ev.add_argument("--n-samples", type=int, default=100_000, help="mesh samples per instance")
-    ev.add_argument("--max-instances", type=int, help="evaluate only the first N instances")
+    ev.add_argument("--n-samples", type=_number(int, ge=1), default=100_000,
+                    help="mesh samples per instance")
+    ev.add_argument("--max-instances", type=_number(int, ge=1),
+                    help="evaluate only the first N instances")
     ev.add_argument("--bundles", action="store_true", help="also write a bundle per instance "
                     "under OUT/bundles/<class>/<instance>")
 
@@ -234,14 +287,17 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     ex.add_argument("--bundle", required=True, help="reconstruction bundle directory")
     ex.add_argument("--dataset", help="dataset of the source views (default: the bundle's)")
     ex.add_argument("--out", required=True, help="output bundle directory (may be --bundle)")
-    ex.add_argument("--max-faces", type=int, default=20_000, help="decimate to this many faces")
-    ex.add_argument("--texture-size", type=int, default=1024, help="atlas side in texels")
-    ex.add_argument("--depth-tolerance", type=float, default=1.0,
+    ex.add_argument("--max-faces", type=_number(int, ge=4), default=20_000,
+                    help="decimate to this many faces")
+    ex.add_argument("--texture-size", type=_number(int, ge=16, le=16384), default=1024,
+                    help="atlas side in texels")
+    ex.add_argument("--depth-tolerance", type=_number(float, gt=0), default=1.0,
                     help="visibility tolerance in pixel footprints")
     ex.add_argument("--visibility", choices=("dataset", "mesh"), default="dataset",
                     help="depth maps for the visibility test: the dataset's (default) or the "
                     "mesh's own (for reconstructions far from the true surface)")
-    ex.add_argument("--views", type=int, nargs="+", help="source view indices to bake from")
+    ex.add_argument("--views", type=_number(int, ge=0), nargs="+",
+                    help="source view indices to bake from")
     ex.add_argument("--progress-lines", action="store_true")
     return parser
 
@@ -251,7 +307,7 @@ def _checkpoint_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", help="dataset directory (default: the checkpoint's training dataset)")
     p.add_argument("--method", help="fail unless the checkpoint is of this method")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=_number(int, ge=1), help="torch CPU threads")
     p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE",
                    help="override a method config field (e.g. threshold=0.3) or a reconstruction "
                    "option (e.g. extraction=dense); repeatable")
@@ -270,6 +326,26 @@ def _open_dataset(path: str | None, fallback: str | None, what: str) -> Any:
     if root is None:
         raise CLIError(f"{what}: --dataset is required")
     return Dataset(root)
+
+
+def _anything(path: Path) -> bool:
+    return True
+
+
+def check_train_out(out: Path, dataset: Any) -> None:
+    """A new training run's --out: not inside (or around) the dataset, and new, empty or holding
+    only files a run of ours writes (a run killed before its first checkpoint)."""
+    from core.checkpoint import BEST, LAST
+    from core.trainer import CONFIG, CURVE, LOG
+    from datagen.dataset import TMP_PREFIX, OutputError, check_replaceable
+
+    check_replaceable(out, _anything, "training run", inputs=(dataset.root,))
+    ours = {LOG, CURVE, CONFIG, LAST, BEST}
+    foreign = sorted(p.name for p in out.iterdir()
+                     if p.name not in ours and not p.name.startswith(TMP_PREFIX)) if out.is_dir() else []
+    if foreign:
+        raise OutputError(out, f"holds files a training run did not write ({', '.join(foreign[:3])}"
+                          f"{', ...' if len(foreign) > 3 else ''}); choose a new or empty --out")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -304,6 +380,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         trainer = Trainer.resume(ckpt, dataset, overrides, on_progress=progress, checkpoint=doc)
     else:
         dataset = _open_dataset(args.dataset, None, "train")
+        check_train_out(out, dataset)
         # Options named like trainer fields (lr, batch_size) set both, so the saved method config
         # tells the truth about the run.
         shared = {k: v for k, v in train_opts.items() if k in {f.name for f in dataclasses.fields(spec.config_cls)}}
@@ -339,13 +416,57 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
     return trained, dataset, config, options
 
 
-def _check_instances(instances: list[Any]) -> None:
+def _check_instances(instances: list[Any], preview_view: int | None = None) -> None:
     """Read each instance's point data and cameras now, so bad input fails before writing."""
     from core.data import load_shape
+    from datagen.dataset import CAMERAS, DatasetError
 
     for inst in instances:
         load_shape(inst)
-        inst.views()
+        views = inst.views()
+        if preview_view is not None and views and preview_view >= len(views):
+            raise DatasetError(inst.path(CAMERAS), f"has {len(views)} views; --preview-view "
+                               f"{preview_view} does not exist (0 to {len(views) - 1})")
+
+
+def bundle_targets(out: Path, dataset: Any, instances: list[Any], single: bool) -> list[Path]:
+    """Where each instance's bundle goes, each checked now (before any work): a new or empty
+    folder or a bundle of ours, outside the dataset, and (for several) inside ``out``."""
+    from core.bundle import check_bundle_out
+    from datagen.dataset import check_replaceable, resolve_inside
+
+    if single:
+        return [check_bundle_out(out, dataset)]
+    check_replaceable(out, _anything, "folder of bundles", inputs=(dataset.root,))
+    targets = [resolve_inside(out, inst.id, out, "bundle folder") for inst in instances]
+    for target in targets:
+        check_bundle_out(target, dataset)
+    return targets
+
+
+EVAL_KIND = "neural-scenes-evaluation"
+
+
+def is_evaluation(out: Path) -> bool:
+    """Whether ``out/metrics.json`` is an evaluation of ours (so eval may replace it)."""
+    try:
+        doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and (
+        doc.get("kind") == EVAL_KIND or {"method", "split", "instances", "mean"} <= set(doc)
+    )
+
+
+def check_eval_out(out: Path, dataset: Any) -> None:
+    """eval's --out: outside the dataset, not a file, and any metrics.md/metrics.json in it ours."""
+    from datagen.dataset import OutputError, check_replaceable
+
+    check_replaceable(out, _anything, "evaluation", inputs=(dataset.root,))
+    present = [n for n in ("metrics.json", "metrics.md") if (out / n).exists()]
+    if present and not is_evaluation(out):
+        raise OutputError(out / present[0], "exists and is not an evaluation this command wrote; "
+                          "refusing to replace it: choose another --out")
 
 
 def _reconstruct_one(trained: Any, inst: Any, config: Any, options: Any, with_metrics: bool,
@@ -387,14 +508,14 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     instances = [dataset.instance(i) for i in ids]
     if not instances:
         raise CLIError(f"{dataset.root}: split {args.split!r} holds no instances")
-    _check_instances(instances)
     single = args.instance is not None and len(args.instance) == 1
+    targets = bundle_targets(Path(args.out), dataset, instances, single)
+    trained.spec.check_reconstruction(config, options)
+    _check_instances(instances, args.preview_view)
     progress = progress_printer(args.progress_lines)
-    out = Path(args.out)
-    for k, inst in enumerate(instances):
+    for k, (inst, target) in enumerate(zip(instances, targets, strict=True)):
         rec, metrics = _reconstruct_one(trained, inst, config, options, not args.no_metrics,
                                         args.n_samples)
-        target = out if single else out / inst.class_name / inst.name
         _bundle_for(trained, dataset, inst, rec, metrics, config, options, target, args.preview_view)
         note = f" iou {metrics['iou']:.3f}" if "iou" in metrics else ""
         if progress:
@@ -453,9 +574,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
         instances = instances[: args.max_instances]
     if not instances:
         raise CLIError(f"{dataset.root}: split {args.split!r} holds no instances")
+    out = Path(args.out)
+    check_eval_out(out, dataset)
+    if args.bundles:
+        bundle_targets(out / "bundles", dataset, instances, False)
+    trained.spec.check_reconstruction(config, options)
     _check_instances(instances)
     progress = progress_printer(args.progress_lines)
-    out = Path(args.out)
     per: dict[str, dict[str, Any]] = {}
     for k, inst in enumerate(instances):
         t0 = time.perf_counter()
@@ -475,6 +600,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         vals = [m[key] for m in per.values() if isinstance(m.get(key), (int, float)) and not isinstance(m.get(key), bool)]
         mean[key] = float(np.mean(vals)) if vals else None
     doc = {
+        "kind": EVAL_KIND,
         "method": trained.spec.name,
         "checkpoint": str(Path(args.checkpoint).resolve()),
         "checkpoint_iteration": int(trained.checkpoint["iteration"]),

@@ -36,6 +36,45 @@ OccupancyFn = Callable[[np.ndarray], np.ndarray]
 _PROB_EPS = 1e-6
 
 
+#: Peak bytes per lattice point of a dense or MISE extraction: the float64 values, their float64
+#: log-odds, marching cubes' own float copy and MISE's masks (measured peaks stay below this).
+GRID_BYTES_PER_POINT = 32
+
+
+def grid_points_per_axis(
+    method: str, resolution0: int, upsampling_steps: int, resolution: int | None = None
+) -> int:
+    """Lattice points per axis that ``extract_mesh`` with these settings fills."""
+    if method == "dense" and resolution is not None:
+        return int(resolution)
+    return int(resolution0) * 2 ** int(upsampling_steps) + 1
+
+
+def available_memory_bytes() -> int:
+    """Memory this process may still use: MemAvailable on Linux, else physical memory."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    import os
+
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def grid_memory_problem(points_per_axis: int, available: int | None = None) -> str | None:
+    """None if a grid of ``points_per_axis``^3 lattice points fits in memory, else why not
+    (so a command can refuse it before minutes of work instead of swapping or being killed)."""
+    need = GRID_BYTES_PER_POINT * points_per_axis**3
+    have = available_memory_bytes() if available is None else available
+    if need <= have:
+        return None
+    return (f"a {points_per_axis}^3 extraction grid needs about {need / 2**30:.1f} GiB, "
+            f"{have / 2**30:.1f} GiB are available; lower the resolution")
+
+
 def lattice_to_world(index: np.ndarray, n_cells: int, box_size: float = 1.1) -> np.ndarray:
     """Integer lattice indices (M, 3) of a grid with n_cells per axis -> points (M, 3) float32."""
     return (box_size * (np.asarray(index, dtype=np.float64) / n_cells - 0.5)).astype(np.float32)

@@ -117,6 +117,10 @@ class MethodSpec:
     ) -> Reconstruction:
         raise NotImplementedError
 
+    def check_reconstruction(self, config: Any, options: Any) -> None:
+        """Raise :class:`RegistryError` for settings that cannot run (a grid that cannot fit in
+        memory), before any work starts. Field bounds are checked already (:func:`check_config`)."""
+
     # The trainer asks these; a method config with ``lr`` / ``batch_size`` fields wins over the
     # class defaults, and TrainConfig values given explicitly win over both.
     def lr(self, config: Any) -> float:
@@ -211,6 +215,47 @@ def field_types(cls: type) -> dict[str, Any]:
     leaves them as strings)."""
     hints = typing.get_type_hints(cls)
     return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls) if f.init}
+
+
+def bounded(default: Any, *, ge: float | None = None, gt: float | None = None,
+            le: float | None = None, lt: float | None = None) -> Any:
+    """A dataclass field with a default and numeric bounds, checked by :func:`check_value` when
+    the CLI parses it and by :func:`check_config` for a whole config (None values pass: they mean
+    "not set")."""
+    return field(default=default, metadata={"bounds": {"ge": ge, "gt": gt, "le": le, "lt": lt}})
+
+
+_BOUND_TEXT = {"ge": ">=", "gt": ">", "le": "<=", "lt": "<"}
+
+
+def check_value(cls: type, name: str, value: Any) -> str | None:
+    """None if ``value`` fits field ``name`` of dataclass ``cls``, else what is wrong.
+
+    Every float must be finite (NaN or infinity is never a setting); bounded fields must lie in
+    their bounds."""
+    if value is None or isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    if isinstance(value, float) and value != value or value in (float("inf"), float("-inf")):
+        return f"{value!r} is not a finite number"
+    meta = {f.name: f.metadata for f in dataclasses.fields(cls)}.get(name, {})
+    for op, limit in meta.get("bounds", {}).items():
+        if limit is None:
+            continue
+        ok = {"ge": value >= limit, "gt": value > limit, "le": value <= limit, "lt": value < limit}[op]
+        if not ok:
+            return f"must be {_BOUND_TEXT[op]} {limit}, got {value!r}"
+    return None
+
+
+def check_config(config: Any, source: str | None = None) -> Any:
+    """``config`` if every field is within its bounds, else :class:`RegistryError` naming the
+    field (and ``source``, e.g. the checkpoint it came from). For ``__post_init__``."""
+    for f in dataclasses.fields(config):
+        problem = check_value(type(config), f.name, getattr(config, f.name))
+        if problem:
+            where = f"{source}: " if source else ""
+            raise RegistryError(f"{where}{type(config).__name__}.{f.name} {problem}")
+    return config
 
 
 def config_from_dict(cls: type, values: dict[str, Any], source: str = "config") -> Any:

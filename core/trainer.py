@@ -10,6 +10,9 @@ Out directory::
     training_curve.png  loss and validation metric against iteration
     config.json         the train and method configs, method, dataset, versions (for people)
 
+A run that was killed while it wrote a checkpoint leaves a ``.tmp-*.pt`` file (as large as a
+checkpoint) beside it; starting or resuming a run in the folder deletes those, and nothing else.
+
 Exact resume: batches come from :class:`core.data.StreamBatchSampler` (a function of seed and
 iteration), items from ``default_rng([seed, epoch, index])``, and the checkpoint holds model,
 optimizer and global RNG states. Validation runs under saved-and-restored RNG states, so whether
@@ -42,13 +45,14 @@ from core.checkpoint import (
     LAST,
     CheckpointError,
     load_checkpoint,
+    remove_stale_temporaries,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
 from core.data import StreamBatchSampler, to_device
 from core.device import resolve_device
-from core.registry import MethodSpec, config_from_dict, config_to_dict, get_method
+from core.registry import MethodSpec, bounded, check_config, config_from_dict, config_to_dict, get_method
 from datagen.dataset import Dataset, atomic_write_bytes, atomic_write_json
 from datagen.provenance import versions
 
@@ -88,22 +92,25 @@ class TrainConfig:
         the run's training time (all sessions, validation included) reaches this (None: no limit).
     """
 
-    iterations: int = 10_000
-    batch_size: int | None = None
-    lr: float | None = None
-    validate_every: int = 1_000
-    checkpoint_every: int = 1_000
-    log_every: int = 10
-    seed: int = 0
+    iterations: int = bounded(10_000, ge=1)
+    batch_size: int | None = bounded(None, ge=1)
+    lr: float | None = bounded(None, gt=0)
+    validate_every: int = bounded(1_000, ge=0)
+    checkpoint_every: int = bounded(1_000, ge=0)
+    log_every: int = bounded(10, ge=0)
+    seed: int = bounded(0, ge=0)
     device: str = "auto"
     out: str = "out/train"
-    val_points: int | None = 100_000
-    val_instances: int | None = None
-    num_workers: int = 0
-    grad_clip: float | None = None
-    threads: int | None = None
+    val_points: int | None = bounded(100_000, ge=1)
+    val_instances: int | None = bounded(None, ge=1)
+    num_workers: int = bounded(0, ge=0)
+    grad_clip: float | None = bounded(None, gt=0)
+    threads: int | None = bounded(None, ge=1)
     progress_bar: bool = True
-    max_seconds: float | None = None
+    max_seconds: float | None = bounded(None, gt=0)
+
+    def __post_init__(self) -> None:
+        check_config(self)
 
 
 #: TrainConfig fields that describe the run's environment, not the optimisation: a resumed run
@@ -280,12 +287,15 @@ class Trainer:
     def _prepare_out(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
         log = self.out / LOG
+        if self.iteration == 0 and (self.out / LAST).exists():
+            raise TrainingError(
+                f"{self.out / LAST}: a run already lives here; pass --resume to continue it "
+                "or choose another --out"
+            )
+        # Temporaries of checkpoint saves that a kill cut short: on resume, and on a fresh start
+        # too (an earlier run may have died during its first checkpoint).
+        remove_stale_temporaries(self.out)
         if self.iteration == 0:
-            if (self.out / LAST).exists():
-                raise TrainingError(
-                    f"{self.out / LAST}: a run already lives here; pass --resume to continue it "
-                    "or choose another --out"
-                )
             atomic_write_bytes(log, b"")
         elif log.exists():
             # A run killed after its last checkpoint logged steps it will now redo: drop them.

@@ -29,6 +29,7 @@ from .dataset import (
     atomic_write_json,
     read_cameras,
     read_json,
+    resolve_inside,
 )
 
 BUNDLE = "bundle.json"
@@ -51,7 +52,7 @@ class Bundle:
 
     def file(self, key: str) -> Path | None:
         rel = self.files.get(key)
-        return None if rel is None else self.root / rel
+        return None if rel is None else resolve_inside(self.root, rel, self.root / BUNDLE, f"files[{key!r}]")
 
     @property
     def mesh_path(self) -> Path:
@@ -102,6 +103,16 @@ def write_bundle_json(root: str | os.PathLike[str], doc: dict[str, Any]) -> None
     atomic_write_json(root / BUNDLE, doc)
 
 
+def is_bundle_dir(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a folder holding a ``bundle.json`` of ours (kind
+    :data:`KIND`): the only kind of folder ``core reconstruct``/``export`` may replace."""
+    try:
+        doc = read_json(Path(path) / BUNDLE)
+    except DatasetError:
+        return False
+    return isinstance(doc, dict) and doc.get("kind") == KIND
+
+
 def read_bundle(root: str | os.PathLike[str]) -> Bundle:
     """Read and validate a bundle directory (or a path to its ``bundle.json``)."""
     root = Path(root)
@@ -123,8 +134,9 @@ def read_bundle(root: str | os.PathLike[str]) -> Bundle:
     if "mesh" not in files:
         raise DatasetError(path, "files must name a 'mesh'")
     for key, rel in files.items():
-        if not isinstance(rel, str) or Path(rel).is_absolute() or ".." in Path(rel).parts:
+        if not isinstance(rel, str):
             raise DatasetError(path, f"files[{key!r}] must be a relative path inside the bundle")
+        resolve_inside(root, rel, path, f"files[{key!r}]")
         if not (root / rel).is_file():
             raise DatasetError(root / rel, f"file is missing (listed as files[{key!r}] in {BUNDLE})")
     if doc.get("frame", "world") != "world":

@@ -326,7 +326,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if isinstance(value, list):  # JSON arrays (a background colour) as the tuples writers expect
             options[key] = tuple(value)
     try:
-        from .exporters import ExportError, export
+        from .exporters import ExportError, UnknownOptionError, export
     except ImportError as e:
         raise _CLIError(f"the exporters (datagen.exporters) are unavailable: {e}") from None
     try:
@@ -334,9 +334,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
         # export leaves nothing behind.
         out = export(args.dataset, args.format, args.out, split=args.split, up_axis=args.up_axis,
                      overwrite=args.overwrite, **options)
-    except TypeError as e:  # an option the format does not take
+    except UnknownOptionError as e:  # an option the format does not take
         raise _CLIError(f"argument --option: {e}", code=2) from None
-    except (ExportError, FileExistsError, ValueError) as e:
+    except DatasetError:
+        raise
+    except (ExportError, ValueError) as e:
         raise _CLIError(str(e)) from None
     print(out)
     return 0

@@ -26,9 +26,10 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,8 @@ from . import conventions as cv
 FORMAT_VERSION = 1
 SUPPORTED_FORMAT_VERSIONS = (1,)
 SPLITS = ("train", "val", "test")
+#: Manifest record statuses: rendered and hashed, or tried and failed (with its error).
+STATUSES = ("complete", "failed")
 TMP_PREFIX = ".tmp-"
 
 MANIFEST = "manifest.json"
@@ -62,8 +65,83 @@ class DatasetError(ValueError):
         super().__init__(f"{self.path}: {problem}")
 
 
+class OutputError(DatasetError):
+    """An output path that a command refuses to write: it exists and is not that command's own
+    output, it is a file where a folder belongs, or it lies inside the input it was made from."""
+
+
 # ----------------------------------------------------------------------------------------------
-# Atomic writes
+# Names and paths that stay inside their root
+
+#: One part of an instance id: a class or instance name. Letters, digits, ``_``, ``-`` and ``.``,
+#: not starting with ``.`` (so never ``..``, a hidden name or one of our ``.tmp-`` temporaries).
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}")
+
+
+def check_instance_id(instance_id: Any, path: str | os.PathLike[str]) -> str:
+    """``instance_id`` if it is ``<class>/<instance>`` with two :data:`SAFE_NAME` parts, else
+    :class:`DatasetError` naming ``path`` (the file the id came from)."""
+    parts = instance_id.split("/") if isinstance(instance_id, str) else []
+    if len(parts) != 2 or not all(SAFE_NAME.fullmatch(p) for p in parts):
+        raise DatasetError(
+            path,
+            f"instance id {instance_id!r} must be '<class>/<instance>', each part letters, digits, "
+            "'_', '-' or '.' and not starting with '.'",
+        )
+    return instance_id
+
+
+def resolve_inside(
+    root: str | os.PathLike[str], relative: str | os.PathLike[str], source: str | os.PathLike[str],
+    what: str = "path",
+) -> Path:
+    """``root / relative`` after symlinks, refusing anything that resolves outside ``root``.
+
+    relative: a path read from ``source`` (a file); absolute paths, ``..`` and symlinks that leave
+    ``root`` raise :class:`DatasetError` naming ``source``. Returns the unresolved joined path (so
+    messages show the dataset's own spelling); the check uses the resolved one.
+    """
+    root = Path(root)
+    rel = Path(relative)
+    if rel.is_absolute() or ".." in rel.parts:
+        raise DatasetError(source, f"{what} {str(relative)!r} must be a relative path inside {root}")
+    joined = root / rel
+    real_root = root.resolve()
+    real = joined.resolve()
+    if real != real_root and not real.is_relative_to(real_root):
+        raise DatasetError(source, f"{what} {str(relative)!r} resolves to {real}, outside {real_root}")
+    return joined
+
+
+# ----------------------------------------------------------------------------------------------
+# Atomic writes that honour the umask
+
+
+def _umask() -> int:
+    """The process umask, read without changing it where Linux allows (thread-safe)."""
+    with contextlib.suppress(OSError, ValueError):
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def make_temp_file(directory: str | os.PathLike[str], prefix: str = TMP_PREFIX, suffix: str = "") -> tuple[int, str]:
+    """``tempfile.mkstemp`` whose file gets the mode a plain ``open`` would give (0666 & ~umask),
+    not mkstemp's 0600: datasets on shared filesystems stay readable by the group."""
+    fd, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=directory)
+    os.fchmod(fd, 0o666 & ~_umask())
+    return fd, name
+
+
+def make_temp_dir(directory: str | os.PathLike[str] | None, prefix: str = TMP_PREFIX) -> Path:
+    """``tempfile.mkdtemp`` with the mode ``mkdir`` would give (0777 & ~umask), not 0700."""
+    path = Path(tempfile.mkdtemp(prefix=prefix, dir=directory))
+    os.chmod(path, 0o777 & ~_umask())
+    return path
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
@@ -71,7 +149,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     reader (or a kill) never sees a partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, dir=path.parent)
+    fd, tmp = make_temp_file(path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -88,20 +166,57 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def check_replaceable(
+    final: str | os.PathLike[str], owned: Callable[[Path], bool], what: str,
+    inputs: tuple[str | os.PathLike[str], ...] = (),
+) -> Path:
+    """Refuse (:class:`OutputError`) an output folder a command may not write.
+
+    final: the folder the command would create or replace. owned(path) -> True when an existing
+    folder is this command's own output (a bundle with our bundle.json, an export with our
+    sidecar, ...); what: that output's name for the message. inputs: folders the command reads
+    (a dataset); ``final`` may be neither inside one of them nor contain one.
+    Returns ``final`` as a Path. Nothing is created.
+    """
+    final = Path(final)
+    real = final.resolve()
+    for src in inputs:
+        src_real = Path(src).resolve()
+        if real == src_real or real.is_relative_to(src_real):
+            raise OutputError(final, f"is inside the input {src}; write the {what} somewhere else")
+        if src_real.is_relative_to(real):
+            raise OutputError(final, f"contains the input {src}; write the {what} somewhere else")
+    if final.is_symlink() or (final.exists() and not final.is_dir()):
+        raise OutputError(final, f"exists and is not a folder; refusing to replace it with a {what}")
+    if final.is_dir() and any(final.iterdir()) and not owned(final):
+        raise OutputError(
+            final,
+            f"exists and is not a {what} (nothing this command wrote); refusing to replace it: "
+            "choose a new or empty folder",
+        )
+    return final
+
+
 @contextlib.contextmanager
-def atomic_instance_dir(final: str | os.PathLike[str]) -> Iterator[Path]:
+def atomic_instance_dir(
+    final: str | os.PathLike[str], owned: Callable[[Path], bool], what: str = "output folder"
+) -> Iterator[Path]:
     """Yield a temporary directory beside ``final``; on success rename it to ``final``.
 
     On any exception (including KeyboardInterrupt) the temporary directory is removed and
     ``final`` is untouched. A process killed with SIGKILL leaves only a ``.tmp-*`` sibling, which
     :func:`remove_stale_temporaries` deletes on the next run. An existing ``final`` is replaced
-    only once the new one is complete.
+    only once the new one is complete, and only when ``owned(final)`` says it is this command's
+    own output (or it is an empty folder): anything else raises :class:`OutputError` before the
+    body runs, so a user's folder is never swapped away (:func:`check_replaceable`).
     """
-    final = Path(final)
+    final = check_replaceable(final, owned, what)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final.name}-", dir=final.parent))
+    tmp = make_temp_dir(final.parent, prefix=f"{TMP_PREFIX}{final.name}-")
     try:
         yield tmp
+        # Checked again: the folder may have changed while the body ran.
+        check_replaceable(final, owned, what)
         if final.exists():
             old = final.with_name(f"{TMP_PREFIX}old-{final.name}")
             if old.exists():
@@ -130,6 +245,11 @@ def remove_stale_temporaries(root: str | os.PathLike[str]) -> list[Path]:
                 p.unlink(missing_ok=True)
             removed.append(p)
     return removed
+
+
+def is_instance_dir(path: Path) -> bool:
+    """Whether ``path`` holds a dataset instance this project wrote (cameras.json and params.json)."""
+    return (path / CAMERAS).is_file() and (path / PARAMS).is_file()
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
@@ -246,8 +366,9 @@ def parse_cameras(doc: Any, path: Path) -> list[View]:
         height = _require(v, "height", int, path, where)
         if width <= 0 or height <= 0:
             raise DatasetError(path, f"views[{i}]: width and height must be positive")
-        near = float(v.get("near", 0.0))
-        far = float(v.get("far", 0.0))
+        near, far = (_finite_number(v, key, path, f"views[{i}].") for key in ("near", "far"))
+        if near < 0 or far < 0 or (far > 0 and far < near):
+            raise DatasetError(path, f"views[{i}]: near {near} and far {far} must be >= 0 with far >= near")
         files = {}
         for key in ("rgb", "depth", "normal"):
             value = v.get(key)
@@ -258,6 +379,14 @@ def parse_cameras(doc: Any, path: Path) -> list[View]:
             files[key] = value
         views.append(View(K=K, c2w=c2w, width=width, height=height, near=near, far=far, **files))
     return views
+
+
+def _finite_number(obj: dict[str, Any], key: str, path: Path, where: str, default: float = 0.0) -> float:
+    """``obj[key]`` as a finite float (``default`` when absent); anything else names the key."""
+    value = obj.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise DatasetError(path, f"{where}{key} must be a finite number, got {value!r}")
+    return float(value)
 
 
 def read_cameras(path: str | os.PathLike[str]) -> list[View]:
@@ -340,6 +469,21 @@ def _check_points_array(path: Path, name: str, a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _loc_scale(path: Path, z: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+    """The canonical frame's (loc (3,), scale) from an npz; world = canonical * scale + loc.
+
+    Absent arrays mean the identity (the original ONet files); present ones must be a finite
+    (3,) loc and a finite positive scalar scale (scale 0 would collapse every mesh to a point).
+    """
+    loc = np.asarray(z.get("loc", np.zeros(3)), dtype=np.float64)
+    scale = np.asarray(z.get("scale", 1.0), dtype=np.float64)
+    if loc.shape != (3,) or not np.all(np.isfinite(loc)):
+        raise DatasetError(path, f"loc must be 3 finite numbers, got shape {loc.shape}")
+    if scale.size != 1 or not np.isfinite(scale).all() or float(scale.reshape(())) <= 0:
+        raise DatasetError(path, f"scale must be one finite positive number, got {scale.tolist()!r}")
+    return loc.astype(np.float32), float(scale.reshape(()))
+
+
 def read_points(path: str | os.PathLike[str]) -> Points:
     """Read ``points.npz`` (ours or the original Occupancy Networks files, float16 or float32)."""
     path = Path(path)
@@ -348,7 +492,7 @@ def read_points(path: str | os.PathLike[str]) -> Points:
     occ = np.unpackbits(z["occupancies"])[: len(pts)].astype(bool)
     if len(occ) != len(pts):
         raise DatasetError(path, f"occupancies hold {len(occ)} bits for {len(pts)} points")
-    return Points(pts, occ, z.get("loc", np.zeros(3, np.float32)), float(z.get("scale", 1.0)))
+    return Points(pts, occ, *_loc_scale(path, z))
 
 
 def write_pointcloud(path: str | os.PathLike[str], pc: PointCloud) -> None:
@@ -374,7 +518,7 @@ def read_pointcloud(path: str | os.PathLike[str]) -> PointCloud:
         raise DatasetError(path, f"normals {nrm.shape} do not match points {pts.shape}")
     if len(pts) == 0:
         raise DatasetError(path, "the point cloud is empty")
-    return PointCloud(pts, nrm, z.get("loc", np.zeros(3, np.float32)), float(z.get("scale", 1.0)))
+    return PointCloud(pts, nrm, *_loc_scale(path, z))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -413,7 +557,7 @@ def write_exr(path: str | os.PathLike[str], channels: dict[str, np.ndarray]) -> 
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     chans = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}
-    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=".exr", dir=path.parent)
+    fd, tmp = make_temp_file(path.parent, suffix=".exr")
     os.close(fd)
     try:
         with OpenEXR.File(header, chans) as f:
@@ -513,10 +657,13 @@ def validate_manifest(doc: Any, path: Path) -> dict[str, Any]:
     _require(doc, "classes", list, path)
     instances = _require(doc, "instances", dict, path)
     for iid, rec in instances.items():
+        check_instance_id(iid, path)
         if not isinstance(rec, dict) or "seed" not in rec or "status" not in rec:
             raise DatasetError(path, f"instances[{iid!r}] needs 'seed' and 'status'")
-        if iid.count("/") != 1:
-            raise DatasetError(path, f"instance id {iid!r} must be '<class>/<instance>'")
+        if rec["status"] not in STATUSES:
+            raise DatasetError(
+                path, f"instances[{iid!r}].status is {rec['status']!r}; expected one of {STATUSES}"
+            )
     return doc
 
 
@@ -538,17 +685,18 @@ class Instance:
         return f"Instance({self.id!r} at {self.root})"
 
     def path(self, relative: str) -> Path:
-        return self.root / relative
+        """``root / relative``, refusing a path that leaves the instance (symlinks included)."""
+        return resolve_inside(self.root, relative, self.root / CAMERAS, "file")
 
     def params(self) -> dict[str, Any]:
-        params = read_json(self.root / PARAMS)
+        params = read_json(self.path(PARAMS))
         if not isinstance(params, dict):
             raise DatasetError(self.root / PARAMS, "top level must be a JSON object")
         return params
 
     @property
     def mesh_path(self) -> Path:
-        return self.root / MESH
+        return self.path(MESH)
 
     def load_mesh(self) -> Any:
         """The watertight ground-truth mesh (canonical frame) as a ``trimesh.Trimesh``."""
@@ -557,26 +705,29 @@ class Instance:
         if not self.mesh_path.is_file():
             raise DatasetError(self.mesh_path, "file is missing")
         try:
-            return trimesh.load(self.mesh_path, process=False, force="mesh")
+            mesh = trimesh.load(self.mesh_path, process=False, force="mesh")
         except Exception as e:
             raise DatasetError(self.mesh_path, f"not a readable mesh ({e})") from None
+        if len(getattr(mesh, "faces", ())) == 0:
+            raise DatasetError(self.mesh_path, "the mesh has no faces")
+        return mesh
 
     def views(self) -> list[View]:
         if self._views is None:
-            self._views = read_cameras(self.root / CAMERAS)
+            self._views = read_cameras(self.path(CAMERAS))
         return self._views
 
     def load_points(self) -> Points:
-        return read_points(self.root / POINTS)
+        return read_points(self.path(POINTS))
 
     def load_pointcloud(self) -> PointCloud:
-        return read_pointcloud(self.root / POINTCLOUD)
+        return read_pointcloud(self.path(POINTCLOUD))
 
     def _view_file(self, i: int, key: str) -> Path:
         rel = getattr(self.views()[i], key)
         if rel is None:
             raise DatasetError(self.root / CAMERAS, f"views[{i}] has no {key} file")
-        return self.root / rel
+        return resolve_inside(self.root, rel, self.root / CAMERAS, f"views[{i}].{key}")
 
     def load_rgba(self, i: int) -> np.ndarray:
         """View ``i``'s image, (H, W, 4) uint8."""
@@ -615,25 +766,38 @@ class Dataset:
     def instance_ids(self, status: str = "complete") -> list[str]:
         return sorted(i for i, r in self.manifest["instances"].items() if r["status"] == status)
 
-    def split(self, name: str) -> list[str]:
-        """Instance ids listed in ``splits/<name>.lst`` (all complete instances if absent)."""
+    def split_path(self, name: str) -> Path:
         if name not in SPLITS:
             raise ValueError(f"unknown split {name!r}; expected one of {SPLITS}")
-        path = self.root / "splits" / f"{name}.lst"
+        return self.root / "splits" / f"{name}.lst"
+
+    def has_split(self, name: str) -> bool:
+        return self.split_path(name).is_file()
+
+    def split(self, name: str) -> list[str]:
+        """Instance ids listed in ``splits/<name>.lst``; a missing list is an error (never
+        "every instance", which would evaluate on the training set)."""
+        path = self.split_path(name)
         if not path.is_file():
-            return self.instance_ids()
-        ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+            raise DatasetError(path, f"file is missing: the dataset has no {name!r} split list")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise DatasetError(path, f"not a readable split list ({e})") from None
+        ids = [line.strip() for line in text.splitlines() if line.strip()]
         known = self.manifest["instances"]
         for iid in ids:
+            check_instance_id(iid, path)
             if iid not in known:
                 raise DatasetError(path, f"lists {iid!r}, which the manifest does not know")
         return ids
 
     def instance(self, instance_id: str) -> Instance:
+        check_instance_id(instance_id, self.manifest_path)
         rec = self.manifest["instances"].get(instance_id)
         if rec is None:
             raise DatasetError(self.manifest_path, f"no instance {instance_id!r}")
-        root = self.root / instance_id
+        root = resolve_inside(self.root, instance_id, self.manifest_path, "instance folder")
         if rec["status"] == "complete" and not root.is_dir():
             raise DatasetError(root, "instance directory is missing (the manifest says it is complete)")
         return Instance(root, instance_id, rec)

@@ -372,28 +372,27 @@ def write_preview(
 ) -> list[Path]:
     """Write the preview PNGs (see the module docstring); returns their paths, contact sheet first.
 
-    ``out_dir`` defaults to ``<dataset>/preview/``. Each PNG is written atomically. Output is
-    deterministic: the same dataset gives the same bytes.
+    ``out_dir`` defaults to ``<dataset>/preview/``. Every picture is made before the first is
+    written, so bad input (an empty mesh, a corrupt file) leaves no PNG behind; each PNG is
+    written atomically. Output is deterministic: the same dataset gives the same bytes.
     """
     ds = Dataset(dataset_root)
     out = Path(out_dir) if out_dir is not None else ds.root / "preview"
     ids = pick_instances(ds, max_instances)
-    written: list[Path] = []
+    pictures: dict[Path, bytes] = {}
     sheet, _ = contact_sheet(ds, ids, max_views=max_views, tile=tile)
-    atomic_write_bytes(out / "contact_sheet.png", _png(sheet))
-    written.append(out / "contact_sheet.png")
+    pictures[out / "contact_sheet.png"] = _png(sheet)
     for iid in ids:
         mesh = ds.instance(iid).load_mesh()
         strip = turntable(mesh.vertices, mesh.faces, n_views=turntable_views, size=turntable_size)
-        path = out / f"turntable-{iid.replace('/', '-')}.png"
-        atomic_write_bytes(path, _png(strip))
-        written.append(path)
+        pictures[out / f"turntable-{iid.replace('/', '-')}.png"] = _png(strip)
     if occupancy and ids:
         tiles = []
         for iid in ids:
             inst = ds.instance(iid)
             p, pc = inst.load_points(), inst.load_pointcloud()
             tiles.append(occupancy_slice(p.points, p.occupancies, pc.points, size=turntable_size))
-        atomic_write_bytes(out / "occupancy.png", _png(_labelled_strip(tiles, ids)))
-        written.append(out / "occupancy.png")
-    return written
+        pictures[out / "occupancy.png"] = _png(_labelled_strip(tiles, ids))
+    for path, data in pictures.items():
+        atomic_write_bytes(path, data)
+    return list(pictures)

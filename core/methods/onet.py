@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+from core.registry import bounded, check_config
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -33,25 +35,28 @@ class ONetConfig:
     Small models for tests or CPU runs: lower c_dim, encoder_hidden and decoder_hidden.
     """
 
-    dim: int = 3  # coordinates per point
-    c_dim: int = 512  # global latent size
-    encoder_hidden: int = 512  # ResnetPointnet hidden_dim (its fc_pos outputs 2x this)
-    decoder_hidden: int = 256  # DecoderCBatchNorm hidden_size
-    n_blocks: int = 5  # residual blocks in encoder and in decoder (fixed to 5 in the authors' code)
+    dim: int = bounded(3, ge=1)  # coordinates per point
+    c_dim: int = bounded(512, ge=1)  # global latent size
+    encoder_hidden: int = bounded(512, ge=1)  # ResnetPointnet hidden_dim (its fc_pos outputs 2x this)
+    decoder_hidden: int = bounded(256, ge=1)  # DecoderCBatchNorm hidden_size
+    n_blocks: int = bounded(5, ge=1)  # residual blocks in encoder and in decoder (5 in the authors' code)
     # Training (the trainer reads these; the model itself does not)
-    lr: float = 1e-4
-    batch_size: int = 64
-    n_points: int = 2048  # query points per shape ("points_subsample")
+    lr: float = bounded(1e-4, gt=0)
+    batch_size: int = bounded(64, ge=1)
+    n_points: int = bounded(2048, ge=1)  # query points per shape ("points_subsample")
     # The ONet paper fed 300 points; ConvONet's comparison (and issue 4) use 3,000 noisy points for
     # every method, so the baseline sees the same input as the methods measured against it.
-    n_inputs: int = 3000  # input surface points per shape ("pointcloud_n")
-    input_noise: float = 0.005  # std of Gaussian noise on input points, object-frame units
+    n_inputs: int = bounded(3000, ge=1)  # input surface points per shape ("pointcloud_n")
+    input_noise: float = bounded(0.005, ge=0)  # std of Gaussian noise on input points, object-frame units
     # Evaluation and extraction
-    threshold: float = 0.2  # occupancy probability at the surface
-    padding: float = 0.1  # extraction box side = 1 + padding
-    resolution0: int = 32  # MISE initial grid (cells per axis)
-    upsampling_steps: int = 2  # MISE refinements: 32 * 2^2 = 128 cells effective
-    eval_batch: int = 100_000  # query points per forward pass at extraction time
+    threshold: float = bounded(0.2, gt=0, lt=1)  # occupancy probability at the surface
+    padding: float = bounded(0.1, ge=0)  # extraction box side = 1 + padding
+    resolution0: int = bounded(32, ge=2)  # MISE initial grid (cells per axis)
+    upsampling_steps: int = bounded(2, ge=0)  # MISE refinements: 32 * 2^2 = 128 cells effective
+    eval_batch: int = bounded(100_000, ge=1)  # query points per forward pass at extraction time
+
+    def __post_init__(self) -> None:
+        check_config(self)
 
     @property
     def box_size(self) -> float:

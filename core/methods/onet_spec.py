@@ -19,7 +19,7 @@ import torch
 
 from core.data import OccupancyDataset, noisy_subsample
 from core.methods.onet import ONet, ONetConfig
-from core.registry import MethodSpec, Reconstruction, register_method
+from core.registry import MethodSpec, Reconstruction, RegistryError, bounded, check_config, register_method
 from datagen.dataset import Dataset, Instance
 
 EXTRACTIONS = ("mise", "dense")
@@ -36,8 +36,13 @@ class ONetOptions:
     """
 
     extraction: str = "mise"
-    resolution: int | None = None
-    input_seed: int = 0
+    resolution: int | None = bounded(None, ge=2)
+    input_seed: int = bounded(0, ge=0)
+
+    def __post_init__(self) -> None:
+        check_config(self)
+        if self.extraction not in EXTRACTIONS:
+            raise RegistryError(f"extraction must be 'mise' or 'dense', got {self.extraction!r}")
 
 
 @register_method("onet")
@@ -75,6 +80,15 @@ class ONetSpec(MethodSpec):
             prob = fn(item["points"])
             ious.append(volumetric_iou(prob >= config.threshold, item["occ"]))
         return {"iou": float(np.mean(ious))}
+
+    def check_reconstruction(self, config: ONetConfig, options: ONetOptions) -> None:
+        from core.extract import grid_memory_problem, grid_points_per_axis
+
+        n = grid_points_per_axis(options.extraction, config.resolution0, config.upsampling_steps,
+                                 options.resolution)
+        problem = grid_memory_problem(n)
+        if problem:
+            raise RegistryError(f"onet {options.extraction} extraction: {problem}")
 
     def reconstruct(
         self,

@@ -38,7 +38,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from ..dataset import atomic_instance_dir
+from ..dataset import atomic_instance_dir, is_instance_dir
 from ..pipeline import PROTOCOL_PREFIX, directory_sha256
 from ..settings import RenderSettings
 
@@ -104,7 +104,7 @@ def run_job(
     try:
         fn = render or load_render_fn()
         settings = RenderSettings.from_dict(job["settings"])
-        with atomic_instance_dir(Path(job["out"])) as tmp:
+        with atomic_instance_dir(Path(job["out"]), is_instance_dir, "dataset instance") as tmp:
             kwargs: dict[str, Any] = {}
             if progress is not None:
                 kwargs["progress"] = progress

@@ -15,7 +15,8 @@ Every export is atomic: it is built in a temporary sibling of ``out`` and rename
 once complete, so a failure (a dataset file that fails validation raises
 :class:`~datagen.dataset.DatasetError` naming it; a dataset the format cannot express raises
 :class:`ExportError`) leaves no output behind. An existing non-empty ``out`` is refused unless
-``overwrite=True`` (then it is replaced only when the new export is complete).
+``overwrite=True``, and then only when it is one of our exports (it holds the sidecar): a
+user's folder is never replaced. The new export replaces the old one only once complete.
 Each export also writes ``neural_scenes_export.json`` at its root: source, options, conversions.
 """
 
@@ -28,7 +29,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..dataset import SPLITS, Dataset, DatasetError, atomic_instance_dir
+from ..dataset import (
+    SPLITS,
+    Dataset,
+    DatasetError,
+    OutputError,
+    atomic_instance_dir,
+    check_replaceable,
+)
 from . import idr, nerf, onet, srn
 from ._common import UP_AXES, Z_UP_TO_Y_UP, ExportError, up_axis_rotation
 
@@ -43,15 +51,21 @@ FORMATS: dict[str, Callable[..., dict[str, Any]]] = {
 SIDECAR = "neural_scenes_export.json"
 
 
+def is_export(path: Path) -> bool:
+    """Whether ``path`` is an export this module wrote (it holds our :data:`SIDECAR`)."""
+    try:
+        doc = json.loads((path / SIDECAR).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") in FORMATS
+
+
 def _check_out(out: Path, root: Path, overwrite: bool) -> None:
-    out_r, root_r = out.resolve(), root.resolve()
-    if out_r == root_r or root_r.is_relative_to(out_r):
-        # Replacing ``out`` would delete the dataset being read.
-        raise ValueError(f"{out}: the export directory must not be or contain the dataset {root}")
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise FileExistsError(f"{out}: exists and is not a directory")
+    """Refuse an ``out`` that is, holds or lies inside the dataset, is a file, or is a non-empty
+    folder that is not one of our exports; an export of ours needs ``overwrite``."""
+    check_replaceable(out, is_export, "dataset export", inputs=(root,))
     if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out}: directory is not empty (overwrite=True, or --overwrite, replaces it)")
+        raise OutputError(out, "holds an earlier export (overwrite=True, or --overwrite, replaces it)")
 
 
 def export(
@@ -76,7 +90,9 @@ def export(
         unknown option raises TypeError before anything is written.
 
     Raises DatasetError (a dataset file is missing or invalid; the message starts with its path),
-    ExportError (the format cannot express this dataset), FileExistsError, ValueError.
+    ExportError (the format cannot express this dataset), OutputError (``out`` is a file, is or
+    holds or lies inside the dataset, or is a non-empty folder that is not one of our exports; an
+    export of ours is replaced only with ``overwrite``), ValueError.
     """
     if fmt not in FORMATS:
         raise ValueError(f"unknown export format {fmt!r}; known: {sorted(FORMATS)}")
@@ -88,7 +104,7 @@ def export(
     out = Path(out)
     ds = Dataset(dataset_root)
     _check_out(out, ds.root, overwrite)
-    with atomic_instance_dir(out) as tmp:
+    with atomic_instance_dir(out, is_export, "dataset export") as tmp:
         info = writer(ds, tmp, split=split, rotation=rotation, **options)
         sidecar = {
             "format": fmt,
@@ -107,12 +123,16 @@ def export(
     return out
 
 
+class UnknownOptionError(TypeError):
+    """An option the format's writer does not take (raised before anything is read or written)."""
+
+
 def _check_options(writer: Callable[..., Any], options: dict[str, Any]) -> None:
     params = inspect.signature(writer).parameters
     unknown = sorted(set(options) - (set(params) - {"ds", "dest", "split", "rotation"}))
     if unknown:
         allowed = sorted(set(params) - {"ds", "dest", "split", "rotation"})
-        raise TypeError(f"unknown option(s) {unknown} for this format; it takes {allowed}")
+        raise UnknownOptionError(f"unknown option(s) {unknown} for this format; it takes {allowed}")
 
 
 __all__ = [
@@ -122,5 +142,8 @@ __all__ = [
     "Z_UP_TO_Y_UP",
     "DatasetError",
     "ExportError",
+    "OutputError",
+    "UnknownOptionError",
     "export",
+    "is_export",
 ]

@@ -131,7 +131,7 @@ def write_instance(root: Path, spec: InstanceSpec, n_points: int, n_surface: int
 
     rng = np.random.default_rng(spec.seed)
     loc = np.asarray(spec.loc, dtype=np.float64)
-    with ds.atomic_instance_dir(root / spec.iid) as tmp:
+    with ds.atomic_instance_dir(root / spec.iid, ds.is_instance_dir) as tmp:
         ds.atomic_write_json(tmp / ds.PARAMS, {"kind": spec.shape.kind,
                                                "extents": list(spec.shape.extents),
                                                "seed": spec.seed})

@@ -22,7 +22,7 @@ def make_dataset(root: Path, n: int = 3) -> ds.Dataset:
     rng = np.random.default_rng(0)
     for i in range(n):
         iid = f"mug/{i:06d}"
-        with ds.atomic_instance_dir(root / iid) as tmp:
+        with ds.atomic_instance_dir(root / iid, ds.is_instance_dir) as tmp:
             ds.atomic_write_json(tmp / ds.PARAMS, {"class": "mug", "seed": i})
             views = [
                 ds.View(K=cv.K_from_fov(50, 32, 24), c2w=cv.look_at([2, 0, 1], [0, 0, 0]), width=32, height=24)
@@ -65,8 +65,12 @@ def test_points_npz_with_odd_count_round_trips(tmp_path: Path) -> None:
     assert back.scale == 2.5 and back.loc.tolist() == [1, 2, 3]
 
 
+def _ours(path: Path) -> bool:
+    return (path / "v").is_file()
+
+
 def test_atomic_instance_dir_leaves_nothing_on_error(tmp_path: Path) -> None:
-    with pytest.raises(RuntimeError), ds.atomic_instance_dir(tmp_path / "c" / "i") as tmp:
+    with pytest.raises(RuntimeError), ds.atomic_instance_dir(tmp_path / "c" / "i", _ours) as tmp:
         (tmp / "half.txt").write_text("x")
         raise RuntimeError("boom")
     assert not (tmp_path / "c" / "i").exists()
@@ -80,7 +84,7 @@ def test_atomic_instance_dir_survives_sigkill(tmp_path: Path) -> None:
         import os, signal, sys
         sys.path.insert(0, {str(Path(__file__).parents[2])!r})
         from datagen import dataset as ds
-        with ds.atomic_instance_dir({str(tmp_path / "c" / "i")!r}) as tmp:
+        with ds.atomic_instance_dir({str(tmp_path / "c" / "i")!r}, lambda p: True) as tmp:
             (tmp / "a.txt").write_text("partial")
             os.kill(os.getpid(), signal.SIGKILL)
         """
@@ -95,13 +99,13 @@ def test_atomic_instance_dir_survives_sigkill(tmp_path: Path) -> None:
 
 def test_existing_instance_replaced_only_when_new_one_completes(tmp_path: Path) -> None:
     final = tmp_path / "c" / "i"
-    with ds.atomic_instance_dir(final) as tmp:
+    with ds.atomic_instance_dir(final, _ours) as tmp:
         (tmp / "v").write_text("1")
-    with pytest.raises(KeyboardInterrupt), ds.atomic_instance_dir(final) as tmp:
+    with pytest.raises(KeyboardInterrupt), ds.atomic_instance_dir(final, _ours) as tmp:
         (tmp / "v").write_text("2")
         raise KeyboardInterrupt
     assert (final / "v").read_text() == "1"
-    with ds.atomic_instance_dir(final) as tmp:
+    with ds.atomic_instance_dir(final, _ours) as tmp:
         (tmp / "v").write_text("3")
     assert (final / "v").read_text() == "3"
     assert sorted(p.name for p in final.parent.iterdir()) == ["i"]

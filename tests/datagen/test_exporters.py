@@ -63,7 +63,7 @@ def make_dataset(root: Path, W: int = 32, H: int = 24) -> ds.Dataset:
     rng = np.random.default_rng(0)
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=RADIUS)
     for n, iid in enumerate(ids):
-        with ds.atomic_instance_dir(root / iid) as tmp:
+        with ds.atomic_instance_dir(root / iid, ds.is_instance_dir) as tmp:
             ds.atomic_write_json(tmp / ds.PARAMS, {"seed": n})
             mesh.export(tmp / ds.MESH)
             K = cv.K_from_fov(50, W, H)
@@ -531,14 +531,17 @@ def test_refuses_to_overwrite(dataset: ds.Dataset, tmp_path: Path) -> None:
     out = tmp_path / "onet"
     out.mkdir()
     export(dataset.root, "onet", out)  # an empty directory is fine
-    with pytest.raises(FileExistsError, match="not empty"):
+    with pytest.raises(ds.OutputError, match="holds an earlier export"):
         export(dataset.root, "onet", out, split="val")
     assert (out / "ball" / "000000").is_dir()  # untouched
     export(dataset.root, "onet", out, split="val", overwrite=True)
     assert not (out / "ball" / "000000").exists() and (out / "ball" / "000001").is_dir()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["onet"]
-    with pytest.raises(ValueError, match="must not be or contain the dataset"):
+    with pytest.raises(ds.OutputError, match="contains the input"):
         export(dataset.root, "onet", dataset.root.parent, overwrite=True)
+    with pytest.raises(ds.OutputError, match="is inside the input"):
+        export(dataset.root, "onet", dataset.root / "exports", overwrite=True)
+    assert not (dataset.root / "exports").exists()
 
 
 def test_bad_arguments(dataset: ds.Dataset, tmp_path: Path) -> None:

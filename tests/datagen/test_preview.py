@@ -46,7 +46,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> ds.Dataset:
             if iid.startswith("cube")
             else trimesh.creation.icosphere(2, R)
         )
-        with ds.atomic_instance_dir(root / iid) as tmp:
+        with ds.atomic_instance_dir(root / iid, ds.is_instance_dir) as tmp:
             mesh.export(tmp / ds.MESH)
             (tmp / "rgb").mkdir()
             views = []
