@@ -665,6 +665,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             methods = available_methods()
         args = build_parser(methods).parse_args(argv)
         return COMMANDS[args.command](args)
+    except SystemExit as e:  # argparse: --help (0) or a usage error (2), already printed
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     except errors as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -208,3 +208,81 @@ def test_exr_round_trip(tmp_path: Path) -> None:
     (tmp_path / "x.exr").write_bytes(b"garbage")
     with pytest.raises(ds.DatasetError, match=r"x\.exr: not a readable OpenEXR"):
         ds.read_depth(tmp_path / "x.exr")
+
+
+# --- untrusted names, paths and outputs --------------------------------------------------------
+
+
+@pytest.mark.parametrize("iid", ["chair/000001", "my_class/a.b-c", "C/1"])
+def test_safe_instance_ids_pass(iid: str) -> None:
+    assert ds.check_instance_id(iid, "manifest.json") == iid
+
+
+@pytest.mark.parametrize("iid", ["../x", "chair/..", "chair/.tmp-x", "/etc", "chair", "a/b/c", "a\\b/c",
+                                 "chair/", "chair/a b", 7, None])
+def test_unsafe_instance_ids_are_refused(iid: object) -> None:
+    with pytest.raises(ds.DatasetError, match="manifest.json: instance id"):
+        ds.check_instance_id(iid, "manifest.json")
+
+
+def test_resolve_inside_follows_symlinks(tmp_path: Path) -> None:
+    root = tmp_path / "root"
+    (root / "sub").mkdir(parents=True)
+    (tmp_path / "outside.png").write_bytes(b"x")
+    (root / "in.png").write_bytes(b"y")
+    (root / "link.png").symlink_to(tmp_path / "outside.png")
+    (root / "sub" / "inner.png").symlink_to(root / "in.png")  # a link that stays inside is fine
+    assert ds.resolve_inside(root, "sub/inner.png", root / "f.json") == root / "sub" / "inner.png"
+    for bad, message in (("link.png", "outside"), ("../outside.png", "must be a relative path"),
+                         (str(tmp_path / "outside.png"), "must be a relative path")):
+        with pytest.raises(ds.DatasetError, match=message) as e:
+            ds.resolve_inside(root, bad, root / "f.json")
+        assert str(e.value).startswith(f"{root / 'f.json'}: ")
+
+
+def test_check_replaceable(tmp_path: Path) -> None:
+    ours = tmp_path / "ours"
+    ours.mkdir()
+    (ours / "v").write_text("1")
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "x").write_text("mine")
+    (tmp_path / "file").write_text("f")
+    (tmp_path / "empty").mkdir()
+    assert ds.check_replaceable(ours, _ours, "thing") == ours
+    assert ds.check_replaceable(tmp_path / "empty", _ours, "thing") == tmp_path / "empty"
+    assert ds.check_replaceable(tmp_path / "new", _ours, "thing") == tmp_path / "new"
+    with pytest.raises(ds.OutputError, match="exists and is not a thing"):
+        ds.check_replaceable(user, _ours, "thing")
+    with pytest.raises(ds.OutputError, match="exists and is not a folder"):
+        ds.check_replaceable(tmp_path / "file", _ours, "thing")
+    with pytest.raises(ds.OutputError, match="is inside the input"):
+        ds.check_replaceable(ours / "deeper", _ours, "thing", inputs=(ours,))
+    with pytest.raises(ds.OutputError, match="contains the input"):
+        ds.check_replaceable(tmp_path, _ours, "thing", inputs=(ours,))
+    # The swap itself refuses too, and leaves the user's folder as it was.
+    with pytest.raises(ds.OutputError), ds.atomic_instance_dir(user, _ours) as tmp:
+        (tmp / "v").write_text("2")
+    assert [p.name for p in user.iterdir()] == ["x"] and (user / "x").read_text() == "mine"
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o002])
+def test_writes_honour_the_umask(tmp_path: Path, umask: int) -> None:
+    old = os.umask(umask)
+    try:
+        ds.atomic_write_bytes(tmp_path / "a" / "f.bin", b"x")
+        ds.write_depth(tmp_path / "a" / "d.exr", np.zeros((2, 2), np.float32))
+        with ds.atomic_instance_dir(tmp_path / "c" / "i", _ours) as tmp:
+            (tmp / "v").write_text("1")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a" / "f.bin").stat().st_mode & 0o777 == 0o666 & ~umask
+    assert (tmp_path / "a" / "d.exr").stat().st_mode & 0o777 == 0o666 & ~umask
+    assert (tmp_path / "c" / "i").stat().st_mode & 0o777 == 0o777 & ~umask
+
+
+def test_manifest_status_must_be_known(tmp_path: Path) -> None:
+    doc = ds.new_manifest(seed=0, settings={}, classes=["c"], generator_version="t", blender_version=None)
+    doc["instances"]["c/000000"] = {"seed": 0, "status": "pending"}
+    with pytest.raises(ds.DatasetError, match=r"instances\['c/000000'\].status is 'pending'"):
+        ds.validate_manifest(doc, tmp_path / "manifest.json")

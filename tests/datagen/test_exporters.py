@@ -563,3 +563,81 @@ def test_import_pulls_in_no_torch_or_matplotlib() -> None:
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+# --- untrusted input: ids and paths stay inside their roots, a user's folder is never replaced ---
+
+
+def _tree(root: Path) -> dict[str, bytes | str]:
+    """Every entry under ``root``: file bytes, link targets, or "dir" (for before/after checks)."""
+    import os
+
+    return {str(p.relative_to(root)): ("link:" + os.readlink(p) if p.is_symlink()
+                                       else p.read_bytes() if p.is_file() else "dir")
+            for p in sorted(root.rglob("*"))}
+
+
+@pytest.fixture()
+def data_copy(dataset: ds.Dataset, tmp_path: Path) -> Path:
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(dataset.root, root)
+    return root
+
+
+def _cli_export(root: Path, out: Path, *extra: str) -> int:
+    from datagen.cli import main
+
+    return main(["export", str(root), "--format", "nerf", str(out), *extra])
+
+
+@pytest.mark.parametrize("bad", ["../outside", "ball/../../outside", "/etc"])
+def test_export_refuses_ids_that_escape(bad: str, data_copy: Path, tmp_path: Path, capsys) -> None:
+    doc = json.loads((data_copy / ds.MANIFEST).read_text())
+    doc["instances"][bad] = doc["instances"].pop("ball/000001")
+    (data_copy / ds.MANIFEST).write_text(json.dumps(doc))
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "cameras.json").write_text("{}")
+    before = _tree(tmp_path)
+    assert _cli_export(data_copy, tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert f"error: {data_copy / ds.MANIFEST}: instance id {bad!r} must be" in err
+    assert _tree(tmp_path) == before
+
+
+def test_export_refuses_an_image_symlinked_outside(data_copy: Path, tmp_path: Path, capsys) -> None:
+    secret = tmp_path / "secret.png"
+    png = data_copy / "ball" / "000000" / "rgb" / "000002.png"
+    secret.write_bytes(png.read_bytes())
+    png.unlink()
+    png.symlink_to(secret)
+    assert _cli_export(data_copy, tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert "views[2].rgb 'rgb/000002.png' resolves to" in err and "outside" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_export_null_near_names_cameras_json(data_copy: Path, tmp_path: Path, capsys) -> None:
+    path = data_copy / "ball" / "000000" / ds.CAMERAS
+    doc = json.loads(path.read_text())
+    doc["views"][0]["near"] = None
+    path.write_text(json.dumps(doc))
+    assert _cli_export(data_copy, tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert f"error: {path}: views[0].near must be a finite number, got None" in err
+    assert "--option" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_export_overwrite_never_replaces_a_user_folder(dataset: ds.Dataset, tmp_path: Path,
+                                                       capsys) -> None:
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "notes.txt").write_text("mine")
+    before = _tree(user)
+    assert _cli_export(dataset.root, user, "--overwrite") == 1
+    assert f"error: {user}: exists and is not a dataset export" in capsys.readouterr().err
+    assert _tree(user) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]

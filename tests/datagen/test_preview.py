@@ -235,3 +235,22 @@ def test_occupancy_slice_orientation() -> None:
     )  # one 2x2 dot each: z = 0.3 and z = 0.55 are off the slab
     assert red[:, 1].min() > 32 and abs(red[:, 0].mean() - 32) < 2  # +x is right
     assert blue[:, 0].max() < 32 and abs(blue[:, 1].mean() - 32) < 2  # +y is up
+
+
+def test_empty_mesh_fails_and_writes_nothing(dataset: ds.Dataset, tmp_path: Path, capsys) -> None:
+    """Bad input fails before the first PNG: no contact sheet from a run that then fails."""
+    import shutil
+
+    from datagen.cli import main
+
+    root = tmp_path / "data"
+    shutil.copytree(dataset.root, root)
+    mesh = root / IDS[-1] / ds.MESH
+    mesh.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                     b"property float z\nelement face 0\nproperty list uchar int vertex_indices\n"
+                     b"end_header\n")
+    out = tmp_path / "preview"
+    assert main(["preview", str(root), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert f"error: {mesh}: the mesh has no faces" in err
+    assert not out.exists()
