@@ -686,7 +686,7 @@ class Instance:
 
     def path(self, relative: str) -> Path:
         """``root / relative``, refusing a path that leaves the instance (symlinks included)."""
-        return resolve_inside(self.root, relative, self.root / CAMERAS, "file")
+        return resolve_inside(self.root, relative, self.root / relative, "file")
 
     def params(self) -> dict[str, Any]:
         params = read_json(self.path(PARAMS))
