@@ -67,6 +67,57 @@ def selected_instances(ds: Dataset, split: str | None) -> list[Instance]:
     return [ds.instance(i) for i in split_lists(ds)[split]]
 
 
+def foreground_depth_range(inst: Instance) -> tuple[float, float]:
+    """(min, max) planar depth in metres of what an instance's views see: the foreground of its
+    depth maps where every view has one, else the views' ``near``/``far`` (a bound of the
+    object's box). :class:`ExportError` when neither is known."""
+    views = inst.views()
+    if views and all(v.depth is not None for v in views):
+        lo, hi = np.inf, 0.0
+        for i in range(len(views)):
+            d = inst.load_depth(i)
+            fg = d[d > 0]
+            if fg.size:
+                lo, hi = min(lo, float(fg.min())), max(hi, float(fg.max()))
+        if hi > 0:
+            return lo, hi
+    known = [(v.near, v.far) for v in views if v.far > 0 and v.near > 0]
+    if not known:
+        raise ExportError(f"{inst.id}: no depth maps and no near/far in cameras.json; "
+                          "cannot fit the scene into a depth range (pass depth_range=None)")
+    return min(n for n, _ in known), max(f for _, f in known)
+
+
+def depth_range_scale(inst: Instance, depth_range: tuple[float, float]) -> tuple[float, tuple[float, float]]:
+    """``(s, (lo, hi))``: the world scale ``s`` (about the origin) that puts every foreground depth
+    of ``inst`` inside ``depth_range``, and the instance's unscaled foreground range.
+
+    Scaling the world by ``s`` multiplies every planar depth by ``s``, so a fit exists when
+    ``hi / lo <= far / near``; ``s`` is then the geometric middle of the admissible interval
+    ``[near / lo, far / hi]`` (equal margins, in ratio, at both ends). Raises
+    :class:`ExportError` naming the instance when the depths span too wide a ratio.
+    """
+    near, far = (float(x) for x in depth_range)
+    if not (0 < near < far and np.isfinite(far)):
+        raise ValueError(f"depth_range must be two numbers 0 < near < far, got {depth_range!r}")
+    lo, hi = foreground_depth_range(inst)
+    s_min, s_max = near / lo, far / hi
+    if s_min > s_max:
+        raise ExportError(
+            f"{inst.id}: its depths {lo:.4g}-{hi:.4g} m span a ratio {hi / lo:.3g}, more than the "
+            f"depth range {near:g}-{far:g} allows ({far / near:.3g}); pass a wider depth_range"
+        )
+    return float(np.sqrt(s_min * s_max)), (lo, hi)
+
+
+def scaled_c2w(c2w: np.ndarray, scale: float) -> np.ndarray:
+    """A camera-to-world after the world is scaled by ``scale`` about the origin (the rotation
+    is unchanged; the camera centre moves with the world)."""
+    out = np.array(c2w, dtype=np.float64)
+    out[:3, 3] *= scale
+    return out
+
+
 def shared_camera(views: list[View]) -> tuple[np.ndarray, int, int] | None:
     """``(K, W, H)`` when every view of the instance has the same intrinsics and size, else None."""
     K0, W0, H0 = views[0].K, views[0].width, views[0].height
@@ -103,11 +154,12 @@ def to_uint8(rgb: np.ndarray) -> np.ndarray:
     return np.clip(np.round(np.asarray(rgb) * 255.0), 0, 255).astype(np.uint8)
 
 
-def depth_png16(inst: Instance, i: int, units_per_metre: float) -> bytes:
+def depth_png16(inst: Instance, i: int, units_per_metre: float, scene_scale: float = 1.0) -> bytes:
     """View ``i``'s planar depth as a 16-bit PNG in integer units (1000 = millimetres for
-    nerfstudio, 10000 = SRN's 0.1 mm); background 0 stays 0. Raises :class:`ExportError` when the
-    depth exceeds the 16-bit range instead of wrapping around silently."""
-    depth = inst.load_depth(i).astype(np.float64)
+    nerfstudio, 10000 = SRN's 0.1 mm); background 0 stays 0. ``scene_scale``: the export's world
+    scale (depths scale with it). Raises :class:`ExportError` when the depth exceeds the 16-bit
+    range instead of wrapping around silently."""
+    depth = inst.load_depth(i).astype(np.float64) * scene_scale
     q = np.round(depth * units_per_metre)
     if q.max(initial=0.0) > 65535:
         raise ExportError(

@@ -48,8 +48,9 @@ def render_sphere(
     return rgba, depth, normal
 
 
-def make_dataset(root: Path, W: int = 32, H: int = 24) -> ds.Dataset:
-    """Three 'ball' instances (one per split) and one 'pebble' (train), N_VIEWS views each."""
+def make_dataset(root: Path, W: int = 32, H: int = 24, shift: tuple[float, float] = (1.3, -0.7)) -> ds.Dataset:
+    """Three 'ball' instances (one per split) and one 'pebble' (train), N_VIEWS views each;
+    ``shift``: the principal point's offset from the image centre in pixels (a lens shift)."""
     import trimesh
 
     ids = [f"ball/{i:06d}" for i in range(3)] + ["pebble/000000"]
@@ -67,8 +68,8 @@ def make_dataset(root: Path, W: int = 32, H: int = 24) -> ds.Dataset:
             ds.atomic_write_json(tmp / ds.PARAMS, {"seed": n})
             mesh.export(tmp / ds.MESH)
             K = cv.K_from_fov(50, W, H)
-            K[0, 2] += 1.3  # an off-centre principal point catches cx/cy mix-ups
-            K[1, 2] -= 0.7
+            K[0, 2] += shift[0]  # an off-centre principal point catches cx/cy mix-ups
+            K[1, 2] += shift[1]
             views = []
             for i in range(N_VIEWS):
                 az = 2 * np.pi * i / N_VIEWS + 0.3 * n
@@ -121,6 +122,12 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> ds.Dataset:
 
 
 @pytest.fixture(scope="module")
+def centred_dataset(tmp_path_factory: pytest.TempPathFactory) -> ds.Dataset:
+    """Like ``dataset`` with the principal point at the image centre, as NeRF's originals need."""
+    return make_dataset(tmp_path_factory.mktemp("centred"), shift=(0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
 def square_dataset(tmp_path_factory: pytest.TempPathFactory) -> ds.Dataset:
     return make_dataset(tmp_path_factory.mktemp("square"), W=24, H=24)
 
@@ -159,61 +166,77 @@ def test_frame_splits() -> None:
 
 
 def load_nerf_split(scene: Path, split: str) -> list[dict]:
-    """bmild/nerf load_blender.py: focal = 0.5 W / tan(0.5 camera_angle_x), cx = W/2, image =
-    file_path + '.png' (RGBA), pose = transform_matrix (OpenGL c2w)."""
+    """bmild/nerf load_blender.py, by its rules: the image is file_path + '.png' (RGBA), the pose
+    transform_matrix (OpenGL c2w), one focal = 0.5 W / tan(0.5 camera_angle_x) for both axes,
+    the principal point at (W/2, H/2); the K it implies is returned as ``K``."""
     meta = json.loads((scene / f"transforms_{split}.json").read_text())
     out = []
     for frame in meta["frames"]:
         img = read_png(scene / (frame["file_path"] + ".png"))
-        W = img.shape[1]
+        H, W = img.shape[:2]
         focal = 0.5 * W / np.tan(0.5 * float(meta["camera_angle_x"]))
-        K_exact = np.array(
-            [[meta["fl_x"], 0, meta["cx"]], [0, meta["fl_y"], meta["cy"]], [0, 0, 1.0]]
-        )
-        out.append(
-            {
-                "img": img,
-                "focal": focal,
-                "K": K_exact,
-                "c2w": np.array(frame["transform_matrix"]) @ FLIP,
-                "frame": frame,
-                "meta": meta,
-            }
-        )
+        K = np.array([[focal, 0, W / 2], [0, focal, H / 2], [0, 0, 1.0]])
+        c2w = np.array(frame["transform_matrix"]) @ FLIP
+        out.append({"img": img, "focal": focal, "K": K, "c2w": c2w, "frame": frame, "meta": meta})
     return out
 
 
-def test_nerf_round_trip(dataset: ds.Dataset, tmp_path: Path) -> None:
+def load_nerfstudio(scene: Path) -> list[dict]:
+    """nerfstudio-data, by its rules: per-frame fl_x, fl_y, cx, cy (falling back to the top
+    level), file_path with its extension, transform_matrix OpenGL c2w."""
+    meta = json.loads((scene / "transforms.json").read_text())
+    out = []
+    for frame in meta["frames"]:
+        get = lambda k: frame.get(k, meta.get(k))  # noqa: E731
+        K = np.array([[get("fl_x"), 0, get("cx")], [0, get("fl_y"), get("cy")], [0, 0, 1.0]])
+        out.append({"img": read_png(scene / frame["file_path"]), "K": K, "frame": frame,
+                    "c2w": np.array(frame["transform_matrix"]) @ FLIP, "meta": meta})
+    return out
+
+
+def opengl_project(pts: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray) -> np.ndarray:
+    """Pixel coordinates of world points through a NeRF camera, computed in the OpenGL camera
+    frame (x right, y up, looking down -z) as the NeRF ray code does."""
+    gl = c2w_cv @ FLIP
+    pc = (pts - gl[:3, 3]) @ gl[:3, :3]
+    return np.stack([K[0, 0] * pc[:, 0] / -pc[:, 2] + K[0, 2],
+                     -K[1, 1] * pc[:, 1] / -pc[:, 2] + K[1, 2]], -1)
+
+
+def test_nerf_round_trip(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
+    """The original loader's cameras project the (scaled) world exactly as ours, and every
+    foreground depth lies inside near = 2, far = 6, the planes run_nerf.py hard-codes."""
+    dataset = centred_dataset
     out = export(dataset.root, "nerf", tmp_path / "nerf", val_fraction=0.2, test_fraction=0.2)
     assert sorted(p.name for p in out.iterdir()) == sorted(["ball", "pebble", SIDECAR])
+    side = json.loads((out / SIDECAR).read_text())
+    assert side["format"] == "nerf" and sorted(side["instances"]) == dataset.instance_ids()
+    assert side["flavour"] == "synthetic" and side["depth_range"] == [2.0, 6.0]
     for inst in dataset.instances():
         scene = out / inst.id
         views = inst.views()
+        s = side["scene_scales"][inst.id]
+        assert s > 1.0  # the sphere sits 1.9-3.1 m from the cameras: scaled up into (2, 6)
         seen = []
         for split in ("train", "val", "test"):
             for f in load_nerf_split(scene, split):
+                assert f["meta"]["neural_scenes"]["scene_scale"] == s
                 i = f["frame"]["view_index"]
                 seen.append(i)
                 v = views[i]
                 assert f["img"].shape == (v.height, v.width, 4)  # RGBA, as the synthetic scenes
                 np.testing.assert_array_equal(f["img"], inst.load_rgba(i))
-                assert f["focal"] == pytest.approx(v.K[0, 0], abs=1e-9)
-                np.testing.assert_allclose(f["K"], v.K, atol=1e-12)
-                np.testing.assert_allclose(f["c2w"], v.c2w, atol=1e-6)
-                # a 3D point lands on the same pixel through the exported camera (OpenGL projection)
-                pts = PROBES
-                pc = (pts - f["c2w"][:3, 3]) @ (f["c2w"] @ FLIP)[:3, :3]  # OpenGL camera frame
-                uv = np.stack(
-                    [
-                        f["K"][0, 0] * pc[:, 0] / -pc[:, 2] + f["K"][0, 2],
-                        -f["K"][1, 1] * pc[:, 1] / -pc[:, 2] + f["K"][1, 2],
-                    ],
-                    -1,
-                )
-                assert_same_projection(pts, v, uv)
+                np.testing.assert_allclose(f["K"], v.K, atol=1e-9)
+                np.testing.assert_allclose(f["c2w"][:3, :3], v.c2w[:3, :3], atol=1e-9)
+                np.testing.assert_allclose(f["c2w"][:3, 3], s * v.c2w[:3, 3], atol=1e-6)
+                # a world point, scaled with the scene, lands on the same pixel
+                assert_same_projection(PROBES, v, opengl_project(s * PROBES, f["K"], f["c2w"]))
                 depth_mm = read_png(scene / f["frame"]["depth_file_path"])
                 assert depth_mm.max() > 255  # 16-bit, not 8-bit
-                np.testing.assert_allclose(depth_mm * 1e-3, inst.load_depth(i), atol=0.5e-3 + 1e-7)
+                metres = depth_mm * 1e-3
+                np.testing.assert_allclose(metres, s * inst.load_depth(i), atol=0.5e-3 + 1e-6)
+                fg = metres[depth_mm > 0]
+                assert fg.min() >= 2.0 and fg.max() <= 6.0
                 assert ((depth_mm == 0) == (inst.load_depth(i) == 0)).all()
         assert sorted(seen) == list(range(N_VIEWS))  # every view exactly once
         assert len(load_nerf_split(scene, "test")) == len(load_nerf_split(scene, "val")) == 1
@@ -225,11 +248,66 @@ def test_nerf_round_trip(dataset: ds.Dataset, tmp_path: Path) -> None:
             studio["train_filenames"] + studio["val_filenames"] + studio["test_filenames"]
         ) == sorted(files)
         assert studio["depth_unit_scale_factor"] == 1e-3
+
+
+def test_nerf_synthetic_refuses_what_the_original_loaders_lose(dataset: ds.Dataset,
+                                                                tmp_path: Path) -> None:
+    """A lens shift would be dropped silently by cx = W/2: refused, naming the instance and view;
+    the nerfstudio flavour keeps it exactly (and writes no transforms_{split}.json)."""
+    with pytest.raises(ExportError, match=r"ball/000000 views\[0\]: principal point .* flavour='nerfstudio'"):
+        export(dataset.root, "nerf", tmp_path / "nerf")
+    assert list(tmp_path.iterdir()) == []
+    out = export(dataset.root, "nerf", tmp_path / "studio", flavour="nerfstudio")
     side = json.loads((out / SIDECAR).read_text())
-    assert side["format"] == "nerf" and sorted(side["instances"]) == dataset.instance_ids()
+    assert side["depth_range"] is None and set(side["scene_scales"].values()) == {1.0}
+    for inst in dataset.instances():
+        scene = out / inst.id
+        assert not list(scene.glob("transforms_*.json"))
+        frames = load_nerfstudio(scene)
+        assert len(frames) == N_VIEWS
+        for f in frames:
+            v = inst.views()[f["frame"]["view_index"]]
+            np.testing.assert_allclose(f["K"], v.K, atol=1e-12)
+            assert_same_projection(PROBES, v, opengl_project(PROBES, f["K"], f["c2w"]))
 
 
-def test_nerf_y_up_rotates_the_world(dataset: ds.Dataset, tmp_path: Path) -> None:
+def test_nerf_synthetic_refuses_per_view_intrinsics(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(centred_dataset.root, root)
+    cams = root / "ball" / "000001" / ds.CAMERAS
+    doc = json.loads(cams.read_text())
+    doc["views"][2]["K"][0][0] *= 1.1
+    doc["views"][2]["K"][1][1] *= 1.1
+    cams.write_text(json.dumps(doc))
+    with pytest.raises(ExportError, match="ball/000001: the views differ in intrinsics"):
+        export(root, "nerf", tmp_path / "nerf")
+    out = export(root, "nerf", tmp_path / "studio", flavour="nerfstudio")
+    frames = load_nerfstudio(out / "ball" / "000001")
+    assert len({f["K"][0, 0] for f in frames}) == 2  # per-frame intrinsics kept
+
+
+def test_nerf_depth_range(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
+    """A chosen range is fitted (and recorded); one too narrow for the scene is refused; None
+    keeps the scene as it is."""
+    out = export(centred_dataset.root, "nerf", tmp_path / "a", depth_range=(0.5, 10.0))
+    side = json.loads((out / SIDECAR).read_text())
+    for iid, s in side["scene_scales"].items():
+        depth = read_png(next((out / iid / "train").glob("*_depth.png"))) * 1e-3
+        assert depth[depth > 0].min() >= 0.5 and depth.max() <= 10.0
+        meta = json.loads((out / iid / "transforms_train.json").read_text())["neural_scenes"]
+        assert meta["scene_scale"] == s and meta["depth_range"] == [0.5, 10.0]
+    with pytest.raises(ExportError, match="span a ratio .* more than the depth range 2-2.2 allows"):
+        export(centred_dataset.root, "nerf", tmp_path / "b", depth_range=(2.0, 2.2))
+    out = export(centred_dataset.root, "nerf", tmp_path / "c", depth_range=None)
+    assert set(json.loads((out / SIDECAR).read_text())["scene_scales"].values()) == {1.0}
+    with pytest.raises(ValueError, match="depth_range"):
+        export(centred_dataset.root, "nerf", tmp_path / "d", depth_range=(3.0, 1.0))
+
+
+def test_nerf_y_up_rotates_the_world(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
+    dataset = centred_dataset
     out = export(
         dataset.root,
         "nerf",
@@ -238,6 +316,7 @@ def test_nerf_y_up_rotates_the_world(dataset: ds.Dataset, tmp_path: Path) -> Non
         up_axis="y",
         depth=False,
         background=(1.0, 1.0, 1.0),
+        depth_range=None,
     )
     assert sorted(p.name for p in out.iterdir()) == sorted(["ball", "pebble", SIDECAR])
     assert not (out / "ball" / "000001").exists()  # split="train" exports train instances only
@@ -314,6 +393,45 @@ def test_srn_round_trip(square_dataset: ds.Dataset, tmp_path: Path) -> None:
                 assert (rgb[inst.load_rgba(i)[..., 3] == 0] == 255).all()  # white background
                 depth = read_png(d / "depth" / f"{i:06d}.png") * 1e-4  # data_util.load_depth
                 np.testing.assert_allclose(depth, inst.load_depth(i), atol=0.5e-4 + 1e-7)
+
+
+def test_srn_export_resolution(square_dataset: ds.Dataset, tmp_path: Path) -> None:
+    """Exported at the side SRN trains at, its loader needs no cx rescale: the loader's camera
+    at the exported size projects like ours scaled by side / W (pixel-centre convention)."""
+    side = 12
+    out = export(square_dataset.root, "srn", tmp_path / "srn", split="train", resolution=side, depth=True)
+    inst = square_dataset.instance("ball/000000")
+    got = load_srn_instance(out / "ball_train" / inst.name)
+    assert (got["H"], got["W"]) == (side, side)
+    for i, v in enumerate(inst.views()):
+        assert got["rgb"][i].shape == (side, side, 3)
+        pc = (PROBES - got["poses"][i][:3, 3]) @ got["poses"][i][:3, :3]
+        uv_int = pc[:, :2] / pc[:, 2:] * got["K_int"][0, 0] + got["K_int"][:2, 2]
+        uv_ours, _ = cv.project(PROBES, v.K, v.c2w)
+        np.testing.assert_allclose(uv_int + 0.5, uv_ours * side / v.width, atol=1e-6)
+        # area-averaged: the mean colour is kept (to rounding)
+        full = np.round(ds.composite(inst.load_rgba(i), (1.0, 1.0, 1.0)) * 255)
+        assert abs(got["rgb"][i].mean() - full.mean()) < 1.0
+        assert read_png(out / "ball_train" / inst.name / "depth" / f"{i:06d}.png").shape == (side, side)
+    with pytest.raises(ValueError, match="resolution"):
+        export(square_dataset.root, "srn", tmp_path / "bad", resolution=3)
+
+
+def test_srn_depth_range_for_pixelnerf(square_dataset: ds.Dataset, tmp_path: Path) -> None:
+    """pixelNeRF's hard-coded chairs range: every foreground depth of the scaled scene inside."""
+    out = export(square_dataset.root, "srn", tmp_path / "srn", depth=True, depth_range=(1.25, 2.75))
+    scales = json.loads((out / SIDECAR).read_text())["scene_scales"]
+    for split in ("train", "val", "test"):
+        for iid in square_dataset.split(split):
+            inst = square_dataset.instance(iid)
+            d = out / f"{inst.class_name}_{split}" / inst.name
+            s = float((d / "scene_scale.txt").read_text())
+            assert s == scales[iid]
+            got = load_srn_instance(d)
+            for i, v in enumerate(inst.views()):
+                np.testing.assert_allclose(got["poses"][i][:3, 3], s * v.c2w[:3, 3], atol=1e-9)
+                depth = read_png(d / "depth" / f"{i:06d}.png") * 1e-4
+                assert depth[depth > 0].min() >= 1.25 and depth.max() <= 2.75
 
 
 def test_srn_rejects_what_it_cannot_express(dataset: ds.Dataset, tmp_path: Path) -> None:
@@ -492,7 +610,7 @@ BREAK = {"nerf": ds.CAMERAS, "srn": ds.CAMERAS, "idr": ds.CAMERAS, "onet": ds.PO
 
 @pytest.mark.parametrize("fmt", sorted(FORMATS))
 def test_invalid_dataset_leaves_nothing(tmp_path: Path, fmt: str) -> None:
-    d = make_dataset(tmp_path / "data", W=16, H=16)
+    d = make_dataset(tmp_path / "data", W=16, H=16, shift=(0.0, 0.0))
     bad = d.instance("ball/000001").path(BREAK[fmt])
     if BREAK[fmt] == ds.CAMERAS:
         doc = json.loads(bad.read_text())
@@ -589,7 +707,7 @@ def data_copy(dataset: ds.Dataset, tmp_path: Path) -> Path:
 def _cli_export(root: Path, out: Path, *extra: str) -> int:
     from datagen.cli import main
 
-    return main(["export", str(root), "--format", "nerf", str(out), *extra])
+    return main(["export", str(root), "--format", "nerf", str(out), "-o", "flavour=nerfstudio", *extra])
 
 
 @pytest.mark.parametrize("bad", ["../outside", "ball/../../outside", "/etc"])
