@@ -537,32 +537,64 @@ EVAL_COLUMNS = (
 )
 
 
+def _mean_of(rows: list[dict[str, Any]]) -> dict[str, float | None]:
+    """Per-key mean of the numeric (not bool, not None) values of ``rows``."""
+    import numpy as np
+
+    keys = sorted({k for m in rows for k, v in m.items()
+                   if isinstance(v, (int, float)) and not isinstance(v, bool)})
+    out: dict[str, float | None] = {}
+    for key in keys:
+        vals = [m[key] for m in rows
+                if isinstance(m.get(key), (int, float)) and not isinstance(m.get(key), bool)]
+        out[key] = float(np.mean(vals)) if vals else None
+    return out
+
+
+def summarise(per: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The eval summary: ``mean`` over the non-empty reconstructions, ``mean_penalised`` over all
+    (an empty mesh counted at the worst-case values core.metrics gives it: distances sqrt(3),
+    IoU, normal consistency and F-scores 0), and ``n_empty``. One empty mesh would otherwise
+    dominate the Chamfer mean (sqrt(3) against a few hundredths), so the two are never mixed."""
+    rows = list(per.values())
+    kept = [m for m in rows if not m.get("empty_mesh")]
+    return {"mean": _mean_of(kept), "mean_penalised": _mean_of(rows),
+            "n_empty": len(rows) - len(kept), "n_instances": len(rows)}
+
+
 def metrics_markdown(doc: dict[str, Any]) -> str:
-    """metrics.md: one row per instance and a mean row."""
+    """metrics.md: one row per instance, the mean over non-empty meshes and the penalised mean."""
     def cell(v: Any) -> str:
         return "n/a" if v is None else f"{v:.4f}"
 
     head = "| instance | " + " | ".join(t for _, t in EVAL_COLUMNS) + " |"
     rule = "|---|" + "---:|" * len(EVAL_COLUMNS)
     rows = [
-        f"| {iid} | " + " | ".join(cell(m.get(k)) for k, _ in EVAL_COLUMNS) + " |"
+        f"| {iid}{' (empty)' if m.get('empty_mesh') else ''} | "
+        + " | ".join(cell(m.get(k)) for k, _ in EVAL_COLUMNS) + " |"
         for iid, m in doc["instances"].items()
     ]
-    rows.append("| **mean** | " + " | ".join(cell(doc["mean"].get(k)) for k, _ in EVAL_COLUMNS) + " |")
+    n, n_empty = len(doc["instances"]), doc.get("n_empty", 0)
+    means = doc.get("mean_penalised", doc["mean"])
+    rows.append(f"| **mean** ({n - n_empty} non-empty) | "
+                + " | ".join(cell(doc["mean"].get(k)) for k, _ in EVAL_COLUMNS) + " |")
+    rows.append(f"| penalised mean (all {n}) | "
+                + " | ".join(cell(means.get(k)) for k, _ in EVAL_COLUMNS) + " |")
     return "\n".join([
-        f"# {doc['method']} on {doc['split']} ({len(doc['instances'])} instances)",
+        f"# {doc['method']} on {doc['split']} ({n} instances, {n_empty} empty)",
         "",
         f"Checkpoint `{doc['checkpoint']}` (iteration {doc['checkpoint_iteration']}), dataset "
         f"`{doc['dataset']}`. Canonical object frame (longest side 1); Chamfer-L1 = (accuracy + "
-        "completeness) / 2, not x10; F-score thresholds in that frame's units.",
+        "completeness) / 2, not x10; F-score thresholds in that frame's units. The mean is over "
+        "the non-empty reconstructions; the penalised mean counts each empty mesh at the worst "
+        "values (accuracy and completeness sqrt(3), IoU, NC and F-scores 0), this project's "
+        "convention.",
         "",
         head, rule, *rows, "",
     ])
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from core.bundle import json_safe
     from core.registry import config_to_dict
     from datagen.dataset import atomic_write_bytes
@@ -593,12 +625,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                         out / "bundles" / inst.class_name / inst.name)
         if progress:
             progress(k + 1, len(instances), f"evaluated {inst.id} iou {metrics['iou']:.3f}")
-    keys = sorted({key for m in per.values() for key, v in m.items()
-                   if isinstance(v, (int, float)) and not isinstance(v, bool)})
-    mean = {}
-    for key in keys:
-        vals = [m[key] for m in per.values() if isinstance(m.get(key), (int, float)) and not isinstance(m.get(key), bool)]
-        mean[key] = float(np.mean(vals)) if vals else None
+    summary = summarise(per)
     doc = {
         "kind": EVAL_KIND,
         "method": trained.spec.name,
@@ -609,7 +636,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         "config": {"method": config_to_dict(config), "options": config_to_dict(options)},
         "n_samples": args.n_samples,
         "instances": per,
-        "mean": mean,
+        **summary,
         "versions": versions(),
     }
     doc = json_safe(doc)
@@ -620,7 +647,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     def show(key: str) -> str:
         return "n/a" if m.get(key) is None else f"{m[key]:.4f}"
 
-    print(f"{trained.spec.name} on {args.split} ({len(per)} instances): IoU {show('iou')}, "
+    print(f"{trained.spec.name} on {args.split} ({len(per)} instances, {doc['n_empty']} empty; "
+          f"means over the non-empty): IoU {show('iou')}, "
           f"Chamfer-L1 {show('chamfer_l1')}, NC {show('normal_consistency')}, "
           f"F@1% {show('fscore@0.01')} -> {out / 'metrics.md'}")
     return 0

@@ -13,10 +13,10 @@ import trimesh
 from scipy.spatial import cKDTree
 from skimage import metrics as skmetrics
 
-# What the authors' evaluator reports for an empty prediction: the diagonal of the unit cube as the
-# distance, squared for the L2 variants. Normal consistency and F-scores get their worst valid
-# value, 0 (the authors' code puts -1 for normals, which would bias averages below the metric's
-# range; F-scores it leaves to a division by zero).
+# The worst-case values an empty prediction gets here: the diagonal of the unit cube as the distance,
+# squared for the L2 variants; normal consistency and F-scores their worst valid value, 0. `core
+# eval` reports means over the non-empty meshes and, separately, a penalised mean that counts
+# empty meshes at these values (this project's convention, not a published one).
 _EMPTY_DISTANCE = float(np.sqrt(3.0))
 
 

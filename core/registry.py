@@ -235,7 +235,7 @@ def check_value(cls: type, name: str, value: Any) -> str | None:
     their bounds."""
     if value is None or isinstance(value, bool) or not isinstance(value, (int, float)):
         return None
-    if isinstance(value, float) and value != value or value in (float("inf"), float("-inf")):
+    if (isinstance(value, float) and value != value) or value in (float("inf"), float("-inf")):
         return f"{value!r} is not a finite number"
     meta = {f.name: f.metadata for f in dataclasses.fields(cls)}.get(name, {})
     for op, limit in meta.get("bounds", {}).items():

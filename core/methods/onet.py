@@ -18,14 +18,13 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from core.registry import bounded, check_config
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from core.nn import CBatchNorm1d, CResnetBlockConv1d, ResnetBlockFC
+from core.registry import bounded, check_config
 
 
 @dataclass

@@ -19,7 +19,14 @@ import torch
 
 from core.data import OccupancyDataset, noisy_subsample
 from core.methods.onet import ONet, ONetConfig
-from core.registry import MethodSpec, Reconstruction, RegistryError, bounded, check_config, register_method
+from core.registry import (
+    MethodSpec,
+    Reconstruction,
+    RegistryError,
+    bounded,
+    check_config,
+    register_method,
+)
 from datagen.dataset import Dataset, Instance
 
 EXTRACTIONS = ("mise", "dense")
@@ -60,6 +67,8 @@ class ONetSpec(MethodSpec):
     ) -> dict[str, OccupancyDataset]:
         common = {"n_inputs": config.n_inputs, "input_noise": config.input_noise, "seed": train.seed}
         train_set = OccupancyDataset(dataset, "train", n_points=config.n_points, **common)
+        if not dataset.has_split("val"):  # no val list: train without validation (train.lst is required)
+            return {"train": train_set}
         val_ids = dataset.split("val")
         if train.val_instances is not None:
             val_ids = val_ids[: train.val_instances]

@@ -101,14 +101,36 @@ def test_eval_writes_markdown_and_json(trained: Path, synthetic_dataset: Path, t
     for m in doc["instances"].values():
         assert keys <= set(m)
         assert m["chamfer_l1"] == pytest.approx((m["accuracy"] + m["completeness"]) / 2)
+    kept = [m for m in doc["instances"].values() if not m["empty_mesh"]]
+    assert doc["n_empty"] == len(ids) - len(kept) and doc["n_instances"] == len(ids)
     for k in keys:
-        assert doc["mean"][k] == pytest.approx(np.mean([m[k] for m in doc["instances"].values()]))
+        assert doc["mean_penalised"][k] == pytest.approx(np.mean([m[k] for m in doc["instances"].values()]))
+        if kept:
+            assert doc["mean"][k] == pytest.approx(np.mean([m[k] for m in kept]))
     md = (tmp_path / "eval" / "metrics.md").read_text()
     assert "| instance | IoU | Chamfer-L1 | Accuracy | Completeness | NC | F@0.5% | F@1% | F@2% |" in md
-    assert md.count("\n| ") == len(ids) + 2  # header, instances, mean (rule line starts "|---")
-    assert f"{doc['mean']['iou']:.4f}" in md.split("**mean**")[1]
+    # header, instances, mean, penalised mean (the rule line starts "|---")
+    assert md.count("\n| ") == len(ids) + 3
+    assert f"{doc['mean_penalised']['iou']:.4f}" in md.split("penalised mean")[1]
     for iid in ids:
         read_bundle(tmp_path / "eval" / "bundles" / iid)
+
+
+def test_eval_summary_keeps_empty_meshes_apart() -> None:
+    """One empty mesh must not move the mean: it is counted, and only the penalised mean has it."""
+    from core.cli import metrics_markdown, summarise
+
+    per = {"a/0": {"iou": 0.8, "chamfer_l1": 0.06, "empty_mesh": False},
+           "a/1": {"iou": 0.6, "chamfer_l1": 0.07, "empty_mesh": False},
+           "b/0": {"iou": 0.0, "chamfer_l1": 3 ** 0.5, "empty_mesh": True}}
+    s = summarise(per)
+    assert s["n_empty"] == 1 and s["n_instances"] == 3
+    assert s["mean"]["chamfer_l1"] == pytest.approx(0.065)
+    assert s["mean_penalised"]["chamfer_l1"] == pytest.approx((0.13 + 3 ** 0.5) / 3)
+    md = metrics_markdown({"method": "m", "split": "test", "checkpoint": "c", "dataset": "d",
+                           "checkpoint_iteration": 1, "instances": per, **s})
+    assert "| b/0 (empty) |" in md and "| **mean** (2 non-empty) | 0.7000 | 0.0650 |" in md
+    assert "(3 instances, 1 empty)" in md and "| penalised mean (all 3) | 0.4667 |" in md
 
 
 def test_export_textures_a_bundle(trained: Path, tmp_path: Path, capsys) -> None:
