@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import mmap
 import os
 import struct
 from dataclasses import dataclass, field
@@ -102,30 +103,211 @@ def image_size(path: Path) -> tuple[int, int]:
     raise InputError(path, "not a PNG or JPEG image (give w and h in the file to use other formats)")
 
 
+#: Blender's hard limits on what a view needs (RenderSettings.resolution_x/y, pixel_aspect_x/y;
+#: Camera.lens in mm; sensor_height is clamped too but unused with the HORIZONTAL fit). Blender
+#: clamps values outside them without a word (w = 1e8 became a 65536-pixel-wide scene), so such
+#: a view could not be exact: it is refused.
+MIN_RESOLUTION, MAX_RESOLUTION = 4, 65536
+MAX_PIXEL_ASPECT = 200.0
+MIN_LENS_MM = 1.0
+
+
+def check_resolution(width: int, height: int, source: Path, where: str = "") -> None:
+    """Refuse a view size Blender's render resolution cannot hold, naming ``source``."""
+    if not (MIN_RESOLUTION <= width <= MAX_RESOLUTION and MIN_RESOLUTION <= height <= MAX_RESOLUTION):
+        raise InputError(
+            source,
+            f"{where}image size {width} x {height} is outside Blender's render resolution limits "
+            f"({MIN_RESOLUTION} to {MAX_RESOLUTION} pixels per side)",
+        )
+
+
+def check_blender_camera(K: np.ndarray, width: int, height: int, source: Path, where: str = "") -> None:
+    """Refuse a view whose exact Blender camera lies outside Blender's limits (see above)."""
+    check_resolution(width, height, source, where)
+    bc = cv.K_to_blender(K, width, height)
+    if max(bc.pixel_aspect_x, bc.pixel_aspect_y) > MAX_PIXEL_ASPECT:
+        raise InputError(
+            source, f"{where}fx / fy = {K[0, 0] / K[1, 1]:g} needs a pixel aspect over Blender's limit {MAX_PIXEL_ASPECT:g}"
+        )
+    if bc.lens < MIN_LENS_MM:
+        raise InputError(
+            source,
+            f"{where}fx = {K[0, 0]:g} at {width} x {height} needs a {bc.lens:g} mm lens on a "
+            f"{bc.sensor_width:g} mm sensor (a field of view too wide), under Blender's {MIN_LENS_MM:g} mm minimum",
+        )
+
+
 def check_image(path: Path, what: str) -> Path:
     if not path.is_file():
         raise InputError(path, f"image is missing ({what})")
     return path
 
 
+#: PLY scalar types and their sizes in bytes; the integer ones as numpy dtypes (list counts).
+PLY_SIZES = {
+    "char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+}  # fmt: skip
+PLY_INTS = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+}  # fmt: skip
+PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+PLY_MAX_HEADER = 1 << 16
+_PLY_PLURALS = {"vertex": "vertices", "face": "faces", "edge": "edges"}
+
+
+@dataclass
+class PlyElement:
+    """One ``element`` of a PLY header: its declared row count and its properties in order,
+    ``(type, None)`` for a scalar and ``(count type, item type)`` for a list."""
+
+    name: str
+    count: int
+    props: list[tuple[str, str | None]] = field(default_factory=list)
+
+    def describe(self) -> str:
+        return f"{self.count} {_PLY_PLURALS.get(self.name, repr(self.name) + ' rows')}"
+
+
+def read_ply_header(path: Path) -> tuple[str, list[PlyElement], int]:
+    """(format, elements, header length in bytes) of a PLY file; InputError for a malformed one."""
+    with open(path, "rb") as f:
+        head = f.read(PLY_MAX_HEADER)
+    end = head.find(b"end_header")
+    newline = head.find(b"\n", end)
+    if not head.startswith(b"ply") or end < 0 or newline < 0:
+        raise InputError(path, "not a PLY file (no 'ply' magic or no 'end_header' line in its first 64 KiB)")
+    try:
+        lines = head[:end].decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        raise InputError(path, "PLY header is not ASCII text") from None
+    fmt = ""
+    elements: list[PlyElement] = []
+    for n, line in enumerate(lines[1:], start=2):
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        bad = f"PLY header line {n} {line.strip()!r}"
+        if words[0] == "format" and len(words) == 3 and words[1] in PLY_FORMATS:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append(PlyElement(words[1], int(words[2])))
+        elif words[0] == "property" and elements and len(words) == 3 and words[1] in PLY_SIZES:
+            elements[-1].props.append((words[1], None))
+        elif words[0] == "property" and elements and len(words) == 5 and words[1] == "list":
+            if words[2] not in PLY_INTS or words[3] not in PLY_SIZES:
+                raise InputError(path, f"{bad}: unknown list types")
+            elements[-1].props.append((words[2], words[3]))
+        else:
+            raise InputError(path, f"{bad} is not a valid format, element or property line")
+    if not fmt:
+        raise InputError(path, "PLY header has no 'format ascii|binary_little_endian|binary_big_endian 1.0' line")
+    return fmt, elements, newline + 1
+
+
+def check_ply_body(path: Path, fmt: str, elements: list[PlyElement], header_len: int) -> None:
+    """Refuse a body too short for what the header declares, before Blender's importer allocates
+    for the header's counts (a header claiming 2e9 vertices, a truncated download): its own
+    message for those is "unknown error". The declared sizes against the file size first (no
+    reading), then the rows themselves: binary ones through a read-only memory map (see
+    :func:`_ply_rows_end`), ASCII ones by counting the body's lines."""
+    size = path.stat().st_size
+    body = size - header_len
+    declared = ", ".join(e.describe() for e in elements)
+    if fmt == "ascii":
+        need = sum(e.count * 2 * len(e.props) for e in elements)  # a digit and a separator per value
+    else:  # every scalar, and the count field of every list (lists may be empty)
+        need = sum(e.count * sum(PLY_SIZES[t] for t, _ in e.props) for e in elements)
+    if body < need:
+        raise InputError(
+            path, f"truncated body: the header declares {declared} (at least {need} bytes) but the body holds {body} bytes"
+        )
+    if fmt == "ascii":
+        rows = sum(e.count for e in elements)
+        lines = 0
+        with open(path, "rb") as f:
+            f.seek(header_len)
+            last = b"\n"
+            while chunk := f.read(1 << 22):
+                lines += chunk.count(b"\n")
+                last = chunk[-1:]
+        lines += last != b"\n"
+        if lines < rows:
+            raise InputError(path, f"truncated body: the header declares {declared} ({rows} lines) but the body has {lines}")
+        return
+    endian = "<" if fmt == "binary_little_endian" else ">"
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as body_map:
+        offset = header_len
+        for e in elements:
+            end = _ply_rows_end(body_map, offset, e, endian)
+            if end is None:
+                raise InputError(
+                    path, f"truncated body: the header declares {declared}, but the file ({size} bytes) ends within the {e.describe()}"
+                )
+            offset = end
+
+
+_STRUCT_INTS = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I"}
+
+
+def _ply_rows_end(buf: mmap.mmap, offset: int, e: PlyElement, endian: str) -> int | None:
+    """Where the binary rows of ``e`` starting at ``offset`` end, or None when ``buf`` ends first.
+    Lists of one constant length (every triangle mesh) are checked with one strided numpy view;
+    rows of varying length (quads and triangles) are walked."""
+    size = len(buf)
+    layout = [
+        (PLY_SIZES[t], None if item is None else (struct.Struct(endian + _STRUCT_INTS[PLY_INTS[t]]), PLY_SIZES[item]))
+        for t, item in e.props
+    ]
+    lists = [i for i, (_, lst) in enumerate(layout) if lst is not None]
+    scalars = sum(n for n, lst in layout if lst is None)
+    if not lists or e.count == 0:
+        end = offset + e.count * scalars
+        return end if end <= size else None
+    if len(lists) == 1:
+        i = lists[0]
+        count_size, (unpack, item_size) = layout[i][0], layout[i][1]
+        pre = sum(n for n, _ in layout[:i])
+        if offset + pre + count_size > size:
+            return None
+        (first,) = unpack.unpack_from(buf, offset + pre)
+        row = scalars + count_size + first * item_size
+        end = offset + e.count * row
+        if end <= size:
+            dtype = np.dtype(endian + PLY_INTS[e.props[i][0]])
+            counts = np.ndarray((e.count,), dtype=dtype, buffer=buf, offset=offset + pre, strides=(row,))
+            constant = bool(np.all(counts == first))
+            del counts  # the map cannot close while a view of it exists
+            if constant:
+                return end
+    for _ in range(e.count):
+        for n, lst in layout:
+            if lst is not None:
+                if offset + n > size:
+                    return None
+                (k,) = lst[0].unpack_from(buf, offset)
+                offset += k * lst[1]
+            offset += n
+    return offset if offset <= size else None
+
+
 def check_mesh_file(path: Path) -> int | None:
-    """Cheap sanity check before Blender's importer runs: exists, known suffix, PLY header sane.
-    Returns the PLY's vertex count (None for other formats)."""
+    """Cheap sanity check before Blender's importer runs: exists, known suffix, PLY header and
+    body sizes consistent. Returns the PLY's vertex count (None for other formats)."""
     if not path.is_file():
         raise InputError(path, "mesh file is missing")
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise InputError(path, f"unsupported mesh format {suffix!r} (supported: {', '.join(MESH_SUFFIXES)})")
     if suffix == ".ply":
-        with open(path, "rb") as f:
-            head = f.read(4096)
-        if not head.startswith(b"ply") or b"end_header" not in head:
-            raise InputError(path, "not a PLY file (no 'ply' magic or no 'end_header' in the header)")
-        header = head.split(b"end_header", 1)[0].decode("ascii", errors="replace")
-        counts = [line.split() for line in header.splitlines() if line.startswith("element vertex")]
-        if not counts or len(counts[0]) != 3 or not counts[0][2].isdigit():
+        fmt, elements, header_len = read_ply_header(path)
+        vertex = next((e for e in elements if e.name == "vertex"), None)
+        if vertex is None:
             raise InputError(path, "PLY header declares no vertices")
-        return int(counts[0][2])
+        check_ply_body(path, fmt, elements, header_len)
+        return vertex.count
     if suffix == ".glb":
         with open(path, "rb") as f:
             if f.read(4) != b"glTF":
@@ -150,9 +332,11 @@ def views_from_dataset_views(
 ) -> list[ViewSpec]:
     out = []
     for i, v in enumerate(views):
+        check_blender_camera(v.K, v.width, v.height, cameras_path, f"views[{i}]: ")
         image = None
         if want_images and v.rgb is not None:
-            candidates = [r / v.rgb for r in image_roots]
+            # cameras.json is checked for '..' and absolute paths; symlinks may still lead out.
+            candidates = [ds.resolve_inside(r, v.rgb, cameras_path, f"views[{i}].rgb") for r in image_roots]
             image = next((c for c in candidates if c.is_file()), None)
             if image is None:
                 raise InputError(
@@ -181,20 +365,32 @@ def _bundle_mesh(bundle: Bundle, textured: bool) -> MeshSpec:
     return MeshSpec(bundle.mesh_path)
 
 
-def _source_instance_images(bundle: Bundle, n_views: int) -> tuple[list[str | None], Path] | None:
+def _source_instance_root(bundle: Bundle) -> Path | None:
+    """The source instance folder that bundle.json's ``source.dataset``/``source.instance`` name
+    (None when it names none). The id must be ``<class>/<instance>`` and stay inside the dataset,
+    symlinks included: a bundle may point at its dataset's instance, not at any folder."""
+    src = bundle.source or {}
+    dataset, instance = src.get("dataset"), src.get("instance")
+    if not (isinstance(dataset, str) and isinstance(instance, str)):
+        return None
+    source = bundle.root / "bundle.json"
+    root = ds.resolve_inside(dataset, instance, source, "source.instance")
+    ds.check_instance_id(instance, source)
+    return root
+
+
+def _source_instance_images(root: Path | None, n_views: int) -> list[str | None] | None:
     """core's bundles carry the source views without image paths: take them from the source
     dataset instance's cameras.json when it is still there and has the same views."""
-    src = bundle.source or {}
-    if not (isinstance(src.get("dataset"), str) and isinstance(src.get("instance"), str)):
+    if root is None:
         return None
-    root = Path(src["dataset"]) / src["instance"]
     try:
         views = ds.read_cameras(root / ds.CAMERAS)
     except DatasetError:
         return None
     if len(views) != n_views:
         return None
-    return [v.rgb for v in views], root
+    return [v.rgb for v in views]
 
 
 def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, textured: bool = True) -> SceneSpec:
@@ -213,20 +409,20 @@ def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, te
     if not views:
         return spec
     roots = [bundle.root]
+    source_root = _source_instance_root(bundle) if want_images else None
     if want_images and all(v.rgb is None for v in views):
-        found = _source_instance_images(bundle, len(views))
-        if found is None:
+        rels = _source_instance_images(source_root, len(views))
+        if rels is None or source_root is None:
             spec.warnings.append(
                 f"{bundle.root / 'bundle.json'}: its views list no images and the source instance "
                 f"{src.get('dataset')}/{src.get('instance')} is not readable: cameras without images"
             )
         else:
-            rels, root = found
             views = [dataclasses.replace(v, rgb=r) for v, r in zip(views, rels, strict=True)]
-            roots = [root]
-            cams_path = root / ds.CAMERAS
-    elif isinstance(src.get("dataset"), str) and isinstance(src.get("instance"), str):
-        roots.append(Path(src["dataset"]) / src["instance"])
+            roots = [source_root]
+            cams_path = source_root / ds.CAMERAS
+    elif source_root is not None:
+        roots.append(source_root)
     spec.views = views_from_dataset_views(views, roots, cams_path, want_images, "view_")
     return spec
 
@@ -298,20 +494,46 @@ def _num(d: dict[str, Any], key: str, path: Path, where: str) -> float | None:
     return float(v)
 
 
-def _resolve_nerf_image(root: Path, file_path: str) -> Path:
-    p = (root / file_path).resolve() if not os.path.isabs(file_path) else Path(file_path)
+def resolve_reference(
+    folder: Path, ref: str, source: Path, what: str, root: str | os.PathLike[str] | None = None
+) -> Path:
+    """The file that ``ref`` (read from ``source``, e.g. its ``frames[3].file_path``) names,
+    relative to ``folder`` (the file's own folder), refused (InputError naming ``source`` and
+    ``what``) unless it resolves, symlinks included, inside ``root``: by default ``folder``
+    itself, so a transforms.json can never make Blender open ``../../etc/passwd``. A ``root``
+    chosen by the user (``ImportOptions.file_root``) may sit above ``folder``, and then ``..``
+    and absolute references that stay under it are allowed."""
+    if root is None:
+        return ds.resolve_inside(folder, ref, source, what)
+    base = Path(os.path.abspath(root))
+    joined = Path(os.path.normpath(os.path.join(os.path.abspath(folder), ref)))
+    if not joined.is_relative_to(base):
+        raise InputError(source, f"{what} {ref!r} names {joined}, outside the chosen file root {base}")
+    real, real_base = joined.resolve(), base.resolve()
+    if real != real_base and not real.is_relative_to(real_base):
+        raise InputError(source, f"{what} {ref!r} resolves to {real}, outside the chosen file root {base}")
+    return joined
+
+
+def _resolve_nerf_image(folder: Path, file_path: str, source: Path, what: str, root: str | None) -> Path:
+    """The image ``file_path`` names (each candidate kept inside the root, see above)."""
+    p = resolve_reference(folder, file_path, source, what, root)
     if p.suffix.lower() in IMAGE_SUFFIXES or p.is_file():
         return p
     # The original NeRF synthetic files omit the extension ("./train/r_0").
     for suffix in (".png", ".jpg", ".jpeg"):
-        q = p.with_name(p.name + suffix)
+        q = resolve_reference(folder, file_path + suffix, source, what, root)
         if q.is_file():
             return q
-    return p.with_name(p.name + ".png")
+    return resolve_reference(folder, file_path + ".png", source, what, root)
 
 
-def parse_nerf_doc(doc: Any, path: Path, want_images: bool, prefix: str = "") -> tuple[list[ViewSpec], list[str]]:
-    """Validate one parsed transforms.json; intrinsics may be global or per frame."""
+def parse_nerf_doc(
+    doc: Any, path: Path, want_images: bool, prefix: str = "", root: str | None = None
+) -> tuple[list[ViewSpec], list[str]]:
+    """Validate one parsed transforms.json; intrinsics may be global or per frame. Every
+    ``file_path`` must stay inside ``root`` (default: the file's folder; see resolve_reference),
+    with images off too: the path also names the camera and may give its size."""
     if not isinstance(doc, dict):
         raise InputError(path, "top level must be a JSON object")
     frames = doc.get("frames")
@@ -322,7 +544,6 @@ def parse_nerf_doc(doc: Any, path: Path, want_images: bool, prefix: str = "") ->
     if distortion:
         warnings.append(f"{path}: lens distortion ({', '.join(distortion)}) is ignored")
     views = []
-    root = path.parent
     for i, fr in enumerate(frames):
         where = f"frames[{i}]."
         if not isinstance(fr, dict):
@@ -344,7 +565,7 @@ def parse_nerf_doc(doc: Any, path: Path, want_images: bool, prefix: str = "") ->
         file_path = fr.get("file_path")
         if file_path is not None and not isinstance(file_path, str):
             raise InputError(path, f"{where}file_path must be a string")
-        image = _resolve_nerf_image(root, file_path) if file_path else None
+        image = _resolve_nerf_image(path.parent, file_path, path, f"{where}file_path", root) if file_path else None
         w, h = get("w"), get("h")
         if w is None or h is None:
             if image is None or not image.is_file():
@@ -356,6 +577,7 @@ def parse_nerf_doc(doc: Any, path: Path, want_images: bool, prefix: str = "") ->
         if w <= 0 or h <= 0 or w != int(w) or h != int(h):
             raise InputError(path, f"{where}w and h must be positive integers, got {w}, {h}")
         W, H = int(w), int(h)
+        check_resolution(W, H, path, f"frames[{i}]: ")
         fl_x, fl_y = get("fl_x"), get("fl_y")
         if fl_x is None and fl_y is None:
             ax, ay = get("camera_angle_x"), get("camera_angle_y")
@@ -379,6 +601,7 @@ def parse_nerf_doc(doc: Any, path: Path, want_images: bool, prefix: str = "") ->
             K = cv.check_K(K)
         except cv.ConventionError as e:
             raise InputError(path, f"{where}: {e}") from None
+        check_blender_camera(K, W, H, path, f"frames[{i}]: ")
         if want_images:
             if image is None:
                 raise InputError(path, f"{where}file_path is missing (import with images off to skip images)")
@@ -388,9 +611,13 @@ def parse_nerf_doc(doc: Any, path: Path, want_images: bool, prefix: str = "") ->
     return views, warnings
 
 
-def read_nerf_spec(path: str | os.PathLike[str], want_images: bool = False) -> SceneSpec:
+def read_nerf_spec(
+    path: str | os.PathLike[str], want_images: bool = False, root: str | os.PathLike[str] | None = None
+) -> SceneSpec:
     """A transforms.json, or a folder with transforms.json or transforms_{train,val,test}.json
-    (each split becomes its own sub-collection)."""
+    (each split becomes its own sub-collection). The images and ``ply_file_path`` must lie
+    inside ``root`` (default: each transforms.json's own folder)."""
+    root = None if root is None or str(root) == "" else str(root)
     path = Path(path)
     if path.is_dir():
         files = [path / "transforms.json"] if (path / "transforms.json").is_file() else []
@@ -403,15 +630,17 @@ def read_nerf_spec(path: str | os.PathLike[str], want_images: bool = False) -> S
     for f in files:
         doc = ds.read_json(f)
         split = f.stem.removeprefix("transforms_") if f.stem.startswith("transforms_") else ""
-        views, warnings = parse_nerf_doc(doc, f, want_images, prefix=f"{split}_" if split else "")
+        views, warnings = parse_nerf_doc(doc, f, want_images, prefix=f"{split}_" if split else "", root=root)
         spec.warnings += warnings
         if split and len(files) > 1:
             spec.groups[split] = views
         else:
             spec.views += views
         ply = doc.get("ply_file_path") if isinstance(doc, dict) else None
-        if isinstance(ply, str):  # nerfstudio's optional point cloud, in the same world frame
-            mesh = (f.parent / ply).resolve()
+        if ply is not None and not isinstance(ply, str):
+            raise InputError(f, "ply_file_path must be a string")
+        if ply:  # nerfstudio's optional point cloud, in the same world frame
+            mesh = resolve_reference(f.parent, ply, f, "ply_file_path", root)
             check_mesh_file(mesh)
             spec.meshes.append(MeshSpec(mesh))
     return spec
@@ -466,6 +695,7 @@ def read_srn_spec(path: str | os.PathLike[str], want_images: bool = False) -> Sc
             # Continuous pixel coordinates with the pixel-edge origin scale linearly.
             s = np.diag([iw / W, ih / H, 1.0])
             K, W, H = s @ K, iw, ih
+    check_blender_camera(K, W, H, root / "intrinsics.txt" if first_image is None else first_image)
     for p in poses:
         nums = [x for row in _read_numbers(p) for x in row]
         if len(nums) != 16:
@@ -489,12 +719,17 @@ __all__ = [
     "MeshSpec",
     "SceneSpec",
     "ViewSpec",
+    "check_blender_camera",
     "check_mesh_file",
+    "check_ply_body",
+    "check_resolution",
     "image_size",
     "parse_nerf_doc",
     "parse_srn_intrinsics",
     "read_bundle_spec",
     "read_instance_spec",
     "read_nerf_spec",
+    "read_ply_header",
     "read_srn_spec",
+    "resolve_reference",
 ]

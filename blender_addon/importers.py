@@ -45,6 +45,11 @@ class ImportOptions:
     set_resolution: set the scene's resolution/pixel aspect from the views (needed for exact K).
     import_mesh: import the mesh files too (cameras only when False).
     renderable_frusta: also build one mesh of all frusta with a Wireframe modifier (renders).
+    textured: bundles: import core's textured mesh (mesh.obj / mesh.glb) when there is one.
+    file_root: NeRF: the folder every file a transforms.json names (file_path, ply_file_path)
+        must resolve inside; empty = the transforms.json's own folder. A file can name anything,
+        so by default it may not reach outside its folder; a user who trusts one that keeps its
+        images beside it (``../images/...``) names the folder above.
     """
 
     up_axis: str = "Z"
@@ -55,6 +60,7 @@ class ImportOptions:
     import_mesh: bool = True
     renderable_frusta: bool = False
     textured: bool = True
+    file_root: str = ""
 
     def validate(self) -> None:
         if self.up_axis not in UP_AXES:
@@ -324,9 +330,10 @@ def import_dataset_instance(
 def import_nerf_transforms(
     path: str | os.PathLike[str], context: bpy.types.Context | None = None, options: ImportOptions | None = None
 ) -> ImportResult:
-    """A NeRF/nerfstudio/instant-ngp transforms.json (or a folder of transforms_<split>.json)."""
+    """A NeRF/nerfstudio/instant-ngp transforms.json (or a folder of transforms_<split>.json);
+    the files it names must lie inside ``options.file_root`` (default: its own folder)."""
     options = _opts(options)
-    spec = formats.read_nerf_spec(path, want_images=options.want_images)
+    spec = formats.read_nerf_spec(path, want_images=options.want_images, root=options.file_root or None)
     return import_scene_spec(context or bpy.context, spec, options)
 
 

@@ -8,7 +8,8 @@ message. Importers leave the file unchanged on any failure (see ``transaction``)
 
 from __future__ import annotations
 
-import tempfile
+import dataclasses
+import shutil
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -16,7 +17,8 @@ from typing import Any
 
 import bpy
 
-from ..datagen.dataset import DatasetError
+from ..datagen.bundle import is_bundle_dir
+from ..datagen.dataset import DatasetError, check_instance_id, check_replaceable, make_temp_dir
 from . import importers, jobs, preferences, props, runner, selection_dataset
 from .formats import InputError
 
@@ -74,7 +76,10 @@ class _ImportBase:
             path = self._path()
             if not path:
                 raise InputError(Path("."), "no file or folder given")
-            result = importers.IMPORTERS[self.kind](path, context, props.import_options_from(self))
+            options = props.import_options_from(self)
+            if getattr(self, "file_root", ""):
+                options = dataclasses.replace(options, file_root=_abspath(self.file_root))
+            result = importers.IMPORTERS[self.kind](path, context, options)
             _report_import(self, path, result)
             return {"FINISHED"}
 
@@ -84,10 +89,23 @@ class _ImportBase:
         layout = self.layout
         for k in props.import_option_props():
             layout.prop(self, k)
+        if hasattr(self, "file_root"):
+            layout.prop(self, "file_root")
 
 
-def _import_operator(name: str, idname: str, label: str, kind: str, directory: bool, glob: str) -> type:
-    annotations: dict[str, Any] = dict(props.import_option_props())
+#: NeRF files name their images; by default those must lie in the transforms.json's folder.
+FILE_ROOT_PROP = bpy.props.StringProperty(
+    name="Files under",
+    description="Folder the files a transforms.json names must lie in (empty: the transforms.json's own folder)",
+    subtype="DIR_PATH",
+    default="",
+)
+
+
+def _import_operator(
+    name: str, idname: str, label: str, kind: str, directory: bool, glob: str, extra: dict[str, Any] | None = None
+) -> type:
+    annotations: dict[str, Any] = {**props.import_option_props(), **(extra or {})}
     if directory:
         annotations["directory"] = bpy.props.StringProperty(name="Folder", subtype="DIR_PATH", default="")
     else:
@@ -115,7 +133,7 @@ NS_OT_import_dataset_instance = _import_operator(
     "NS_OT_import_dataset_instance", "ns.import_dataset_instance", "Import Dataset Instance", "INSTANCE", True, ""
 )
 NS_OT_import_nerf = _import_operator(
-    "NS_OT_import_nerf", "ns.import_nerf", "Import NeRF transforms.json", "NERF", False, "*.json"
+    "NS_OT_import_nerf", "ns.import_nerf", "Import NeRF transforms.json", "NERF", False, "*.json", {"file_root": FILE_ROOT_PROP}
 )
 NS_OT_import_srn = _import_operator("NS_OT_import_srn", "ns.import_srn", "Import SRN Folder", "SRN", True, "")
 
@@ -261,20 +279,29 @@ class NS_OT_reconstruct(bpy.types.Operator):
             ckpt = Path(_abspath(self.checkpoint))
             if not self.checkpoint or not ckpt.is_file():
                 raise InputError(ckpt, "checkpoint file is missing")
-            out = Path(_abspath(self.out)) if self.out else Path(tempfile.mkdtemp(prefix="ns-bundle-"))
-            first = None
-            if self.source == "SELECTION":
-                tmp_ds = Path(tempfile.mkdtemp(prefix="ns-selection-"))
-                settings = selection_dataset.SelectionRenderSettings(views=self.selection_views, resolution=64, samples=8)
-                first = selection_dataset.render_selection_steps(context, tmp_ds, settings, "selection", "input")
-                dataset, instance = tmp_ds, "selection/input"
-            else:
+            dataset: Path | None = None
+            if self.source != "SELECTION":
                 dataset = _require_dir(_abspath(self.dataset), "dataset folder")
                 if not dataset.is_dir():
                     raise InputError(dataset, "dataset folder does not exist")
-                if self.instance.count("/") != 1:
-                    raise InputError(dataset, f"instance must be '<class>/<instance>', got {self.instance!r}")
+                check_instance_id(self.instance, dataset)
+            out = Path(_abspath(self.out)) if self.out else None
+            if out is not None:
+                # core refuses it too, but only after seconds of loading: tell the user now.
+                check_replaceable(out, is_bundle_dir, "reconstruction bundle", inputs=(dataset,) if dataset else ())
+            first = None
+            if dataset is None:
+                settings = selection_dataset.SelectionRenderSettings(views=self.selection_views, resolution=64, samples=8)
+                tmp_ds = make_temp_dir(None, "ns-selection-")
+                try:
+                    first = selection_dataset.render_selection_steps(context, tmp_ds, settings, "selection", "input")
+                except BaseException:
+                    shutil.rmtree(tmp_ds, ignore_errors=True)  # nothing in it yet: validation failed
+                    raise
+                dataset, instance = tmp_ds, "selection/input"
+            else:
                 instance = self.instance
+            out = out or make_temp_dir(None, "ns-bundle-")
             cmd = jobs.core_reconstruct_command(
                 python,
                 checkpoint=ckpt,

@@ -16,7 +16,10 @@ updated when the folder already holds a dataset). No ``points.npz``: occupancy n
 mesh, which user meshes rarely are.
 
 The instance folder is built under a ``.tmp-`` name and renamed when complete, so a cancelled or
-failed run leaves nothing half-written; the scene's settings are restored either way.
+failed run leaves nothing half-written; the scene's settings are restored either way. An existing
+folder at the instance's place is replaced only when it is a dataset instance
+(``datagen.dataset.is_instance_dir``) or empty: checked before the first view renders and again
+just before the swap, so a user's folder of the same name is never swapped away.
 """
 
 from __future__ import annotations
@@ -24,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import re
 import shutil
-import tempfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -305,6 +307,8 @@ def render_selection_steps(
         ds.validate_manifest(ds.read_json(out / ds.MANIFEST), out / ds.MANIFEST)
     instance_name = safe_name(instance_name or (context.active_object or objects[0]).name)
     instance_id = f"{safe_name(class_name)}/{instance_name}"
+    ds.check_instance_id(instance_id, out / ds.MANIFEST)
+    ds.check_replaceable(out / instance_id, ds.is_instance_dir, "dataset instance")
     depsgraph = context.evaluated_depsgraph_get()
     verts, faces = selection_triangles(objects, depsgraph)
     if len(faces) == 0:
@@ -332,7 +336,7 @@ def _render_steps(
 
     final = out / instance_id
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{ds.TMP_PREFIX}{instance_name}-", dir=final.parent))
+    tmp = ds.make_temp_dir(final.parent, prefix=f"{ds.TMP_PREFIX}{instance_name}-")
     saved = _Saved()
     created: list[Any] = []
     complete = False
@@ -391,6 +395,7 @@ def _render_steps(
             yield Progress(i + 2, total, "rendering views")
 
         ds.write_cameras(tmp / ds.CAMERAS, views, extra={"source": "blender selection"})
+        ds.check_replaceable(final, ds.is_instance_dir, "dataset instance")  # it may have appeared meanwhile
         if final.exists():
             old = final.with_name(f"{ds.TMP_PREFIX}old-{final.name}")
             shutil.rmtree(old, ignore_errors=True)

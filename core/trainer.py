@@ -52,7 +52,14 @@ from core.checkpoint import (
 )
 from core.data import StreamBatchSampler, to_device
 from core.device import resolve_device
-from core.registry import MethodSpec, bounded, check_config, config_from_dict, config_to_dict, get_method
+from core.registry import (
+    MethodSpec,
+    bounded,
+    check_config,
+    config_from_dict,
+    config_to_dict,
+    get_method,
+)
 from datagen.dataset import Dataset, atomic_write_bytes, atomic_write_json
 from datagen.provenance import versions
 

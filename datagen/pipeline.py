@@ -24,6 +24,12 @@
 Ctrl-C / SIGTERM stop the workers, keep every complete instance, leave no half-written one and
 leave the manifest consistent with the directories; :attr:`RunSummary.interrupted` is then set and
 the CLI exits with 130 (143 for SIGTERM).
+
+Temporary folders outside the dataset are named after the pid of their owner
+(:func:`make_owned_dir`): each worker's TMPDIR ``ns-worker-<coordinator pid>-*`` (Blender puts its
+session folder there) and the renderer's ``/dev/shm/ns-render-<worker pid>-*``. The coordinator
+removes a worker's once it has exited, however it ended; a run's start removes those whose owner
+is gone (:func:`sweep_stale_scratch`), which is what a killed coordinator's workers leave.
 """
 
 from __future__ import annotations
@@ -33,10 +39,12 @@ import hashlib
 import json
 import os
 import queue
+import re
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import deque
@@ -82,6 +90,13 @@ RUN_LOCK = ".datagen-run.lock"
 SEED_MASK = 0x7FFF_FFFF
 #: Grace period for workers to clean up after SIGTERM before they are killed.
 STOP_GRACE_S = 5.0
+#: Scratch folders outside the dataset are named ``<prefix><pid>-<random>`` after the process
+#: that owns them, so that a later run can tell a dead process's leftovers from a live one's:
+#: the renderer's per-view EXRs (``/dev/shm/ns-render-<worker pid>-*``) and each worker's
+#: temporary root (``$TMPDIR/ns-worker-<coordinator pid>-*``, the worker's TMPDIR, which is
+#: where Blender puts its session folder ``blender_*``).
+RENDER_SCRATCH_PREFIX = "ns-render-"
+WORKER_TMP_PREFIX = "ns-worker-"
 
 
 class PipelineError(Exception):
@@ -229,7 +244,10 @@ class _FileLock:
     def acquire(self, *, shared: bool = False, blocking: bool = True) -> bool:
         if fcntl is None:
             return True
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:  # 0666 & ~umask, like every other file of the dataset (group shards can share it)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        except PermissionError:  # another user's lock file: flock works on a read-only fd too
+            self._fd = os.open(self.path, os.O_RDONLY)
         flags = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | (0 if blocking else fcntl.LOCK_NB)
         try:
             fcntl.flock(self._fd, flags)
@@ -329,6 +347,84 @@ def _cleanup_temporaries(root: Path, instances: list[PlannedInstance], everythin
 
 
 # ----------------------------------------------------------------------------------------------
+# Scratch folders outside the dataset (named after their owner's pid)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (another user's process counts as alive). On Windows,
+    where ``os.kill`` would terminate the process, every pid counts as alive (nothing is swept)."""
+    if os.name == "nt":
+        return True
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # PermissionError: someone else's process; anything else: assume alive
+        return True
+    return True
+
+
+def scratch_base() -> Path:
+    """Where the renderer keeps its per-view files: ``/dev/shm`` (memory) when it is there and
+    writable, else the temporary directory."""
+    shm = Path("/dev/shm")
+    if shm.is_dir() and os.access(shm, os.W_OK | os.X_OK):
+        return shm
+    return Path(tempfile.gettempdir())
+
+
+def make_owned_dir(base: str | os.PathLike[str], prefix: str) -> Path:
+    """A new private folder ``base/<prefix><this pid>-<random>``."""
+    return Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-", dir=base))
+
+
+def owner_pid(name: str, prefix: str) -> int | None:
+    """The pid in a folder name made by :func:`make_owned_dir` (None for any other name)."""
+    m = re.fullmatch(re.escape(prefix) + r"([0-9]+)-.+", name)
+    return int(m.group(1)) if m else None
+
+
+def sweep_dead_owned_dirs(base: str | os.PathLike[str], prefix: str,
+                          pids: set[int] | None = None) -> list[Path]:
+    """Remove the folders ``base/<prefix><pid>-*`` of this user whose process is gone.
+
+    Only names :func:`make_owned_dir` makes, only real folders (no links) owned by this user,
+    only when ``pid`` is not alive; with ``pids``, only those pids' folders. Returns them.
+    """
+    removed: list[Path] = []
+    try:
+        entries = list(os.scandir(base))
+    except OSError:
+        return removed
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    for entry in entries:
+        pid = owner_pid(entry.name, prefix)
+        if pid is None or (pids is not None and pid not in pids):
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+        except OSError:
+            continue
+        if not entry.is_dir(follow_symlinks=False) or (uid is not None and st.st_uid != uid):
+            continue
+        if pid == os.getpid() or pid_alive(pid):
+            continue
+        shutil.rmtree(entry.path, ignore_errors=True)
+        removed.append(Path(entry.path))
+    return removed
+
+
+def sweep_stale_scratch() -> list[Path]:
+    """Remove what killed renders left outside their datasets: render scratch folders of dead
+    workers and worker temporary roots (with Blender's ``blender_*`` inside) of dead
+    coordinators. Run at the start of every render run."""
+    return [*sweep_dead_owned_dirs(scratch_base(), RENDER_SCRATCH_PREFIX),
+            *sweep_dead_owned_dirs(tempfile.gettempdir(), WORKER_TMP_PREFIX)]
+
+
+# ----------------------------------------------------------------------------------------------
 # Workers
 
 
@@ -373,6 +469,11 @@ class _Worker:
 
     Workers run in their own session, so a Ctrl-C at the terminal reaches only the coordinator,
     which then stops them in order (SIGTERM, then SIGKILL after a grace period).
+
+    Each worker gets a temporary root of its own, ``ns-worker-<coordinator pid>-*`` in this
+    process's temporary directory, as TMPDIR (Blender's session folder ``blender_*`` and Python's
+    temporaries land there). Once the worker has exited, however it ended (kill -9 included),
+    :meth:`cleanup` removes that root and the worker's render scratch folder.
     """
 
     def __init__(self, slot: int, cmd: list[str], env: dict[str, str], events: queue.Queue) -> None:
@@ -384,18 +485,24 @@ class _Worker:
         self.job: PlannedInstance | None = None
         self.done = 0
         self.retiring = False
-        self.proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            env=env,
-            text=True,
-            encoding="utf-8",
-            errors="replace",
-            bufsize=1,
-            start_new_session=True,
-        )
+        self.tmp_root = make_owned_dir(tempfile.gettempdir(), WORKER_TMP_PREFIX)
+        env = {**env, "TMPDIR": str(self.tmp_root), "TEMP": str(self.tmp_root), "TMP": str(self.tmp_root)}
+        try:
+            self.proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                env=env,
+                text=True,
+                encoding="utf-8",
+                errors="replace",
+                bufsize=1,
+                start_new_session=True,
+            )
+        except BaseException:
+            shutil.rmtree(self.tmp_root, ignore_errors=True)
+            raise
         self._err_thread = threading.Thread(target=self._read_stderr, daemon=True)
         self._err_thread.start()
         self.out_thread = threading.Thread(target=self._read_stdout, daemon=True)
@@ -415,6 +522,7 @@ class _Worker:
                 self.tail.append(line.rstrip("\n"))
         self.proc.wait()
         self._err_thread.join(timeout=2.0)
+        self.cleanup()
         self.events.put((self, None))  # None = the worker has exited
 
     def _read_stderr(self) -> None:
@@ -446,6 +554,14 @@ class _Worker:
 
     def tail_text(self, n: int = 12) -> str:
         return "\n".join(list(self.tail)[-n:])
+
+    def cleanup(self) -> None:
+        """Remove the worker's temporary root and render scratch folder, once it has exited
+        (a worker that exits normally removes its scratch itself; a killed one cannot)."""
+        if self.proc.returncode is None and self.proc.poll() is None:
+            return
+        shutil.rmtree(self.tmp_root, ignore_errors=True)
+        sweep_dead_owned_dirs(scratch_base(), RENDER_SCRATCH_PREFIX, {self.proc.pid})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -654,6 +770,8 @@ def render_dataset(
     t0 = time.monotonic()
     if options.workers < 1:
         raise PipelineError("--workers must be at least 1")
+    # Leftovers of killed runs outside any dataset (render scratch, Blender's session folders).
+    sweep_stale_scratch()
     everything = plan(job)
     mine = shard(everything, *options.shard) if options.shard else everything
     existing, warnings = _open_existing(out, job)
@@ -888,6 +1006,7 @@ def _render_with_workers(
     events: queue.Queue = queue.Queue()
     pending = deque(todo)
     workers: list[_Worker] = []
+    retired: list[_Worker] = []  # left after their Kth instance; may still be exiting
     n_slots = min(options.workers, len(todo))
     next_slot = 0
 
@@ -950,11 +1069,13 @@ def _render_with_workers(
                 # takes its place.
                 w.retire()
                 workers.remove(w)
+                retired[:] = [r for r in retired if r.out_thread.is_alive()]  # gone and cleaned up
+                retired.append(w)
                 if pending:
                     spawn()
                 threading.Thread(target=w.proc.wait, daemon=True).start()
     finally:
-        _stop_workers(workers, events, store, summary, progress, peaks)
+        _stop_workers(workers, events, store, summary, progress, peaks, retired)
 
 
 def _stop_workers(
@@ -964,22 +1085,26 @@ def _stop_workers(
     summary: RunSummary,
     progress: _Progress,
     peaks: list[float],
+    retired: list[_Worker] | None = None,
 ) -> None:
-    """Stop every worker (normal end, error or interrupt) and keep the results they still sent."""
+    """Stop every worker (normal end, error or interrupt), keep the results they still sent,
+    and remove the workers' temporary folders (retired workers' too, once they have exited)."""
     _ignore_signals()  # a second Ctrl-C must not cut the (bounded) shutdown short
     for w in workers:
         w.retire()
         if w.job is not None:
             w.terminate()  # its render is abandoned; atomic_instance_dir cleans up
     deadline = time.monotonic() + STOP_GRACE_S
-    for w in workers:
+    everyone = [*workers, *(retired or [])]
+    for w in everyone:
         try:
             w.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             w.kill()
             w.proc.wait()
-    for w in workers:
+    for w in everyone:
         w.out_thread.join(timeout=2.0)  # it may still be passing on the worker's last reply
+        w.cleanup()
     # Results that arrived while we were stopping: those instances are complete, record them.
     while True:
         try:

@@ -31,12 +31,12 @@ longest side). ``mesh.ply``, ``points.npz`` and ``pointcloud.npz`` are always ca
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import io
 import json
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,6 +50,7 @@ from mathutils import Matrix
 from .. import conventions as cv
 from .. import dataset as ds
 from ..cameras import intrinsics, sample_cameras
+from ..pipeline import RENDER_SCRATCH_PREFIX, make_owned_dir, scratch_base, sweep_dead_owned_dirs
 from ..provenance import versions
 from ..settings import RenderSettings
 from . import scene as sc
@@ -80,6 +81,33 @@ Progress = Callable[[int, int], None]
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), stream])
+
+
+# ----------------------------------------------------------------------------------------------
+# Scratch folders: Cycles writes each pass to a file, which is read back and deleted at once. The
+# folder is ``ns-render-<pid>-*`` in /dev/shm (see datagen.pipeline.scratch_base); it goes when
+# its renderer closes or the process exits, and a killed process's is removed by the next
+# renderer (or render run, or the coordinator that started the worker).
+
+_SCRATCH_DIRS: set[Path] = set()
+
+
+def _remove_scratch_dirs() -> None:
+    for path in list(_SCRATCH_DIRS):
+        shutil.rmtree(path, ignore_errors=True)
+        _SCRATCH_DIRS.discard(path)
+
+
+atexit.register(_remove_scratch_dirs)
+
+
+def new_scratch_dir() -> Path:
+    """A scratch folder for this process, after removing those of processes that are gone."""
+    base = scratch_base()
+    sweep_dead_owned_dirs(base, RENDER_SCRATCH_PREFIX)
+    path = make_owned_dir(base, RENDER_SCRATCH_PREFIX)
+    _SCRATCH_DIRS.add(path)
+    return path
 
 
 # ----------------------------------------------------------------------------------------------
@@ -356,7 +384,7 @@ class Renderer:
         self.scene.render.use_sequencer = False
         self._objects: list[Any] = []
         self._materials: list[Any] = []
-        self._tmp = Path(tempfile.mkdtemp(prefix="ns-render-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
+        self._tmp = new_scratch_dir()
         self._intrinsics: tuple[Any, ...] | None = None
         self._samples = 16
         self._denoise = False
@@ -561,6 +589,7 @@ class Renderer:
             if world is not None and world.users == 0:
                 bpy.data.worlds.remove(world)
         shutil.rmtree(self._tmp, ignore_errors=True)
+        _SCRATCH_DIRS.discard(self._tmp)
 
 
 _DEFAULT: Renderer | None = None

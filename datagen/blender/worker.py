@@ -16,6 +16,12 @@ Protocol (one JSON object per line, every reply line prefixed with
 - end of stdin: the worker exits with 0. SIGTERM: the instance being rendered is abandoned (its
   temporary directory removed) and the worker exits with 143.
 
+Temporary files: the coordinator gives each worker a TMPDIR of its own
+(``ns-worker-<coordinator pid>-*``), where Blender's session folder ``blender_*`` lands, and removes
+it once the worker has exited, even by kill -9. The renderer's scratch folder
+(``/dev/shm/ns-render-<worker pid>-*``) goes at exit (atexit: end of stdin, SIGTERM), or, after a
+kill, when the coordinator sees the worker gone or the next render starts.
+
 Replies go to a private duplicate of the original stdout, and file descriptor 1 is pointed at
 stderr, so everything Blender itself prints (render logs, warnings) lands on stderr instead of
 interleaving with the protocol.

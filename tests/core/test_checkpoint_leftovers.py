@@ -43,7 +43,7 @@ def _assert_user_files_intact(out: Path) -> None:
 
 
 def _train_config(out: Path, iterations: int) -> TrainConfig:
-    return TrainConfig(iterations=iterations, out=str(out), validate_every=2, checkpoint_every=2,
+    return TrainConfig(iterations=iterations, out=str(out), validate_every=1, checkpoint_every=1,
                        log_every=1, val_points=500, progress_bar=False, threads=1)
 
 
@@ -54,16 +54,16 @@ def test_stale_checkpoint_temporaries_go_at_start_and_resume(synthetic_dataset: 
     out.mkdir()
     _plant_user_files(out)
     (out / ".tmp-abc.pt").write_bytes(b"\0" * 4096)  # a save killed before this run started
-    Trainer("onet", d, _train_config(out, 2), tiny_onet_config).fit()
+    Trainer("onet", d, _train_config(out, 1), tiny_onet_config).fit()
     assert not (out / ".tmp-abc.pt").exists()
     _assert_user_files_intact(out)
-    assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 2
+    assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 1
 
     (out / ".tmp-k3_x9zq1.pt").write_bytes(b"\0" * 4096)  # mkstemp's shape of name
-    Trainer.resume(out / ck.LAST, d, {"iterations": 4}).fit()
+    Trainer.resume(out / ck.LAST, d, {"iterations": 2}).fit()
     assert sorted(p.name for p in out.glob(".tmp-*.pt")) == [".tmp-dir.pt"]  # only the user's folder
     _assert_user_files_intact(out)
-    assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 4
+    assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 2
 
 
 #: Runs ``python -m core train ...`` with torch.save replaced by one that, when it writes the
@@ -90,32 +90,31 @@ sys.exit(main(sys.argv[1:]))
 
 def test_kill_9_during_a_checkpoint_save_then_resume(synthetic_dataset: Path, tmp_path: Path,
                                                      tiny_onet_flags: list[str], tiny_onet_config) -> None:
-    """A real training process is SIGKILLed halfway through writing its iteration-4 checkpoint:
-    the iteration-2 checkpoint survives, the half-written temporary (mode 0666 & ~umask) stays
+    """A real training process is SIGKILLed halfway through writing its iteration-2 checkpoint:
+    the iteration-1 checkpoint survives, the half-written temporary (mode 0666 & ~umask) stays
     until --resume, which deletes it and nothing of the user's."""
     out = tmp_path / "run"
-    out.mkdir()
-    _plant_user_files(out)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "KILL_AT": "4"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "KILL_AT": "2"}
     killed = subprocess.run(
         [sys.executable, "-c", _DYING_SAVE, "train", "onet", "--dataset", str(synthetic_dataset),
-         "--out", str(out), "--iterations", "4", "--checkpoint-every", "2", "--validate-every", "2",
+         "--out", str(out), "--iterations", "2", "--checkpoint-every", "1", "--validate-every", "1",
          "--val-points", "500", "--threads", "1", "--no-progress-bar", *tiny_onet_flags],
         env=env, cwd=ROOT, capture_output=True, text=True, timeout=120, umask=0o027)
     assert killed.returncode == -9, killed.stderr
-    assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 2  # the previous one, whole
+    assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 1  # the previous one, whole
     temps = [p for p in out.glob(".tmp-*.pt") if p.is_file()]
     assert len(temps) == 1, temps
     assert temps[0].stat().st_size > 1000  # the torn half of a real checkpoint
     assert stat.S_IMODE(temps[0].stat().st_mode) == 0o640  # the umask's, not mkstemp's 0600
     assert stat.S_IMODE((out / ck.LAST).stat().st_mode) == 0o640
 
-    resumed = Trainer.resume(out / ck.LAST, ds.Dataset(synthetic_dataset), {"iterations": 4})
-    assert resumed.iteration == 2
+    _plant_user_files(out)  # (a new run refuses a folder with them; a resume does not mind)
+    resumed = Trainer.resume(out / ck.LAST, ds.Dataset(synthetic_dataset), {"iterations": 2})
+    assert resumed.iteration == 1
     resumed.fit()
     assert not temps[0].exists()
     assert sorted(p.name for p in out.glob(".tmp-*")) == [".tmp-dir.pt", ".tmp-notes.txt"]
     _assert_user_files_intact(out)
     doc = ck.load_checkpoint(out / ck.LAST)
-    assert doc["iteration"] == 4
+    assert doc["iteration"] == 2
     assert all(torch.isfinite(v).all() for v in doc["model"].values() if v.is_floating_point())

@@ -78,8 +78,13 @@ def test_sigkill_after_checkpoint_then_resume_matches(synthetic_dataset: Path, t
     assert killed.returncode == -9, killed.stderr
     doc = ck.load_checkpoint(tmp_path / "killed" / ck.LAST)
     assert doc["iteration"] == 4
+    # What a kill during a save leaves (a .tmp-*.pt) goes on resume; the user's files stay.
+    (tmp_path / "killed" / ".tmp-abc.pt").write_bytes(b"\0" * 1000)
+    (tmp_path / "killed" / "notes.txt").write_bytes(b"mine\n")
     resumed = run(tmp_path / "killed", ["--resume"])
     assert resumed.returncode == 0, resumed.stderr
+    assert not (tmp_path / "killed" / ".tmp-abc.pt").exists()
+    assert (tmp_path / "killed" / "notes.txt").read_bytes() == b"mine\n"
     # The uninterrupted run, in this process (one thread, as the subprocesses).
     d = ds.Dataset(synthetic_dataset)
     _train(d, tmp_path / "straight", ONetConfig(**synth.TINY_ONET), 8, log_every=1, threads=1)

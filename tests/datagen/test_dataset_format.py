@@ -221,7 +221,7 @@ def test_safe_instance_ids_pass(iid: str) -> None:
 @pytest.mark.parametrize("iid", ["../x", "chair/..", "chair/.tmp-x", "/etc", "chair", "a/b/c", "a\\b/c",
                                  "chair/", "chair/a b", 7, None])
 def test_unsafe_instance_ids_are_refused(iid: object) -> None:
-    with pytest.raises(ds.DatasetError, match="manifest.json: instance id"):
+    with pytest.raises(ds.DatasetError, match=r"manifest\.json: instance id"):
         ds.check_instance_id(iid, "manifest.json")
 
 

@@ -187,8 +187,8 @@ def load_nerfstudio(scene: Path) -> list[dict]:
     meta = json.loads((scene / "transforms.json").read_text())
     out = []
     for frame in meta["frames"]:
-        get = lambda k: frame.get(k, meta.get(k))  # noqa: E731
-        K = np.array([[get("fl_x"), 0, get("cx")], [0, get("fl_y"), get("cy")], [0, 0, 1.0]])
+        fx, fy, cx, cy = (frame.get(k, meta.get(k)) for k in ("fl_x", "fl_y", "cx", "cy"))
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
         out.append({"img": read_png(scene / frame["file_path"]), "K": K, "frame": frame,
                     "c2w": np.array(frame["transform_matrix"]) @ FLIP, "meta": meta})
     return out
@@ -298,7 +298,7 @@ def test_nerf_depth_range(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
         assert depth[depth > 0].min() >= 0.5 and depth.max() <= 10.0
         meta = json.loads((out / iid / "transforms_train.json").read_text())["neural_scenes"]
         assert meta["scene_scale"] == s and meta["depth_range"] == [0.5, 10.0]
-    with pytest.raises(ExportError, match="span a ratio .* more than the depth range 2-2.2 allows"):
+    with pytest.raises(ExportError, match=r"span a ratio .* more than the depth range 2-2\.2 allows"):
         export(centred_dataset.root, "nerf", tmp_path / "b", depth_range=(2.0, 2.2))
     out = export(centred_dataset.root, "nerf", tmp_path / "c", depth_range=None)
     assert set(json.loads((out / SIDECAR).read_text())["scene_scales"].values()) == {1.0}

@@ -6,6 +6,7 @@ sizes (32 px, 2 views, 4 spp, 2000 points) and compare datasets file by file (sh
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -295,22 +296,43 @@ def test_two_shards_in_one_folder_equal_one_run(reference: Path, tmp_path: Path)
     assert runs[2, 2]["worker_starts"] == 2 and runs[2, 2]["workers"] == 2
 
 
+def _children(pid: int) -> set[int]:
+    kids: set[int] = set()
+    for f in Path(f"/proc/{pid}/task").glob("*/children"):
+        with contextlib.suppress(OSError):
+            kids.update(int(x) for x in f.read_text().split())
+    return kids
+
+
 def test_kill_9_then_rerun_completes_identically(reference: Path, tmp_path: Path) -> None:
     out = tmp_path / "ds"
-    proc = start("render", str(out), *JOB, "--no-progress")
+    tmp = tmp_path / "tmp"  # the runs' TMPDIR: where worker TMPDIRs (and Blender's folders) go
+    tmp.mkdir()
+    env = _env(TMPDIR=str(tmp))
+    proc = start("render", str(out), *JOB, "--no-progress", env=env)
     wait_for_complete(out, proc, 1)
+    workers = _children(proc.pid)
     proc.kill()  # SIGKILL: no cleanup at all in the coordinator
     proc.wait(timeout=30)
     time.sleep(0.3)  # the worker dies with its parent (PR_SET_PDEATHSIG)
+    # What the killed run left outside the dataset: its worker's TMPDIR with Blender's session
+    # folder, and (in /dev/shm) the worker's render scratch folder.
+    assert list(tmp.glob(f"{pipeline.WORKER_TMP_PREFIX}{proc.pid}-*/blender_*"))
+    scratch = [p for w in workers for p in pipeline.scratch_base().glob(f"{pipeline.RENDER_SCRATCH_PREFIX}{w}-*")]
+    if list(Path("/proc/self/task").glob("*/children")):  # Linux: the worker's pid was seen
+        assert len(workers) == 1 and len(scratch) == 1, (workers, scratch)
     done = [d for d in IDS if (out / d).is_dir()]
     assert done and len(done) < len(IDS)
     ref = instance_files(reference)
     # What the killed run left is either complete and right, or a .tmp-* sibling to be removed.
     for path, digest in instance_files(out).items():
         assert "/.tmp-" in path or ref[path] == digest, path
-    r = datagen("render", str(out), *JOB, "--no-progress")
+    r = datagen("render", str(out), *JOB, "--no-progress", env=env)
     assert r.returncode == 0, r.stderr
     assert f"{len(IDS)}/{len(IDS)} instances complete" in r.stdout
+    # The rerun swept the killed run's leftovers, and left none of its own.
+    assert not list(tmp.iterdir()), sorted(p.name for p in tmp.rglob("*"))
+    assert not [p for p in scratch if p.exists()]
     assert instance_files(out) == ref
     assert manifest_records(out) == manifest_records(reference)  # each instance once, same hashes
     assert splits(out) == splits(reference)
