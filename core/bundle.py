@@ -67,20 +67,6 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-def reconstruction_metrics(
-    mesh: Any, instance: Instance, n_samples: int = 100_000, seed: int = 0
-) -> dict[str, Any]:
-    """IoU, Chamfer-L1 (accuracy, completeness), normal consistency and F-scores of a
-    canonical-frame mesh against the instance's ``points.npz`` and ``pointcloud.npz``."""
-    from core.metrics import mesh_iou, mesh_metrics
-
-    cloud = instance.load_pointcloud()
-    pts = instance.load_points()
-    out: dict[str, Any] = {"iou": float(mesh_iou(mesh, pts.points, pts.occupancies))}
-    out.update(mesh_metrics(mesh, cloud.points, cloud.normals, n_samples=n_samples, seed=seed))
-    return out
-
-
 def _upscale(img: np.ndarray, min_size: int) -> np.ndarray:
     factor = max(1, math.ceil(min_size / max(1, min(img.shape[:2]))))
     return img.repeat(factor, axis=0).repeat(factor, axis=1) if factor > 1 else img
@@ -103,6 +89,21 @@ def render_preview(
         gt = np.full((view.height, view.width, 3), 0.5)
     gap = np.ones((view.height, max(2, view.width // 32), 3))
     both = np.concatenate([render, gap, gt], axis=1)
+    return _upscale(np.clip(np.round(both * 255), 0, 255).astype(np.uint8), min_size)
+
+
+def image_preview(views: dict[str, np.ndarray], instance: Instance, min_size: int = 256) -> np.ndarray:
+    """(H, 2W + gap, 3) uint8: the first rendered view beside its ground truth (when the view is
+    named after a view index of the instance; grey otherwise)."""
+    name = sorted(views)[0]
+    img = np.clip(np.asarray(views[name], dtype=np.float64), 0.0, 1.0)
+    n = len(instance.views())
+    gt = (composite(instance.load_rgba(int(name))) if name.isdigit() and int(name) < n
+          and instance.views()[int(name)].rgb is not None else np.full_like(img, 0.5))
+    if gt.shape != img.shape:
+        gt = np.full_like(img, 0.5)
+    gap = np.ones((img.shape[0], max(2, img.shape[1] // 32), 3))
+    both = np.concatenate([img, gap, gt], axis=1)
     return _upscale(np.clip(np.round(both * 255), 0, 255).astype(np.uint8), min_size)
 
 
@@ -152,20 +153,31 @@ def write_bundle(
     """Write a bundle for one reconstructed instance; returns its directory.
 
     mesh: canonical-frame ``trimesh.Trimesh`` (moved to the world frame here, with loc and scale
-    from the instance's points.npz). metrics/config/extras: plain values (NaN becomes null).
+    from the instance, :func:`core.evaluate.instance_frame`), or None for a method that produces
+    images only (then ``views`` must hold some). metrics/config/extras: plain values (NaN
+    becomes null).
     views: optional rendered images written to ``views/<name>.png``. extra_files: more files
     (relative path -> bytes) listed under their stem in ``files``. An existing ``out_dir`` is
     replaced only when it is a bundle (:func:`check_bundle_out`), once the new one is complete.
     """
+    from core.evaluate import instance_frame
+
     out_dir = check_bundle_out(out_dir, dataset)
-    pts = instance.load_points()
-    world = to_world(mesh, pts.loc, pts.scale)
+    if mesh is None and not views:
+        raise ValueError(f"{instance.id}: a bundle needs a mesh or rendered views")
+    loc, scale = instance_frame(instance)
+    world = to_world(mesh, loc, scale) if mesh is not None else None
     with atomic_instance_dir(out_dir, is_bundle_dir, "reconstruction bundle") as tmp:
-        files: dict[str, str] = {"mesh": MESH, "cameras": CAMERAS}
-        atomic_write_bytes(tmp / MESH, world.export(file_type="ply"))
+        files: dict[str, str] = {"cameras": CAMERAS}
+        if world is not None:
+            atomic_write_bytes(tmp / MESH, world.export(file_type="ply"))
+            files["mesh"] = MESH
         write_cameras(tmp / CAMERAS, source_views(instance), extra={"source_instance": instance.id})
-        if instance.views():
+        if instance.views() and world is not None:
             atomic_write_bytes(tmp / PREVIEW, png_bytes(render_preview(world, instance, preview_view)))
+            files["preview"] = PREVIEW
+        elif views:
+            atomic_write_bytes(tmp / PREVIEW, png_bytes(image_preview(views, instance)))
             files["preview"] = PREVIEW
         for name, img in (views or {}).items():
             rel = f"views/{name}.png"
@@ -181,8 +193,8 @@ def write_bundle(
                 "dataset": str(dataset.root.resolve()),
                 "instance": instance.id,
                 "dataset_seed": dataset.seed,
-                "loc": np.asarray(pts.loc, dtype=float).tolist(),
-                "scale": float(pts.scale),
+                "loc": np.asarray(loc, dtype=float).tolist(),
+                "scale": float(scale),
                 **(source or {}),
             },
             config=json_safe(config),
@@ -228,6 +240,8 @@ def write_textured_bundle(
     if not instance_id:
         raise DatasetError(bundle.root / "bundle.json", "source.instance is missing; cannot find the views")
     instance = dataset.instance(instance_id)
+    if bundle.mesh_path is None:
+        raise DatasetError(bundle.root / "bundle.json", "the bundle has no mesh (its method renders images); nothing to texture")
     try:
         mesh = trimesh.load(bundle.mesh_path, process=False, force="mesh")
     except Exception as e:

@@ -21,10 +21,7 @@ Importing this module is cheap: torch and the methods load inside the command th
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import sys
-import time
 import types
 import typing
 from collections.abc import Callable, Sequence
@@ -88,29 +85,29 @@ def parse_value(tp: Any, text: str, name: str) -> Any:
 def add_config_options(
     parser: argparse.ArgumentParser | Any, cls: type, prefix: str, skip: Sequence[str] = ()
 ) -> None:
-    """One ``--field-name`` option per field of dataclass ``cls`` (dest ``prefix + name``).
+    """One option per leaf field of dataclass ``cls``: ``--field-name``, or for nested configs
+    ``--model.c-dim`` (dest ``prefix + "model.c_dim"``).
 
     Options default to "not given" (argparse.SUPPRESS) so only what the user typed overrides
     the dataclass defaults.
     """
-    from core.registry import field_types
+    from core.registry import config_fields
 
-    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
-    for name, tp in field_types(cls).items():
-        if name in skip:
+    for path, f in config_fields(cls).items():
+        if path in skip:
             continue
-        flag = "--" + name.replace("_", "-")
-        default = defaults.get(name)
-        shown = "" if default is dataclasses.MISSING else f" (default: {default})"
-        base, optional = _base_type(tp)
+        flag = "--" + path.replace("_", "-")
+        shown = f" (default: {f.default})"
+        base, optional = _base_type(f.tp)
+        where = f"{f.owner.__name__}.{f.name}"
         if base is bool:
-            parser.add_argument(flag, dest=prefix + name, action=argparse.BooleanOptionalAction,
-                                default=argparse.SUPPRESS, help=f"{cls.__name__}.{name}{shown}")
+            parser.add_argument(flag, dest=prefix + path, action=argparse.BooleanOptionalAction,
+                                default=argparse.SUPPRESS, help=f"{where}{shown}")
         else:
             parser.add_argument(
-                flag, dest=prefix + name, default=argparse.SUPPRESS, metavar=name.upper(),
-                type=_option_type(cls, name, tp, flag),
-                help=f"{cls.__name__}.{name}{shown}" + (" ('none' allowed)" if optional else ""),
+                flag, dest=prefix + path, default=argparse.SUPPRESS, metavar=f.name.upper(),
+                type=_option_type(f.owner, f.name, f.tp, flag),
+                help=f"{where}{shown}" + (" ('none' allowed)" if optional else ""),
             )
 
 
@@ -169,11 +166,13 @@ def given(ns: argparse.Namespace, prefix: str) -> dict[str, Any]:
 
 
 def split_options(pairs: Sequence[str], spec: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``KEY=VALUE`` strings -> (method-config overrides, reconstruction-option overrides)."""
-    from core.registry import field_types
+    """``KEY=VALUE`` strings -> (method-config overrides by dotted path, reconstruction-option
+    overrides). A config KEY is its path ("extraction.threshold") or, when that is unambiguous,
+    its last part ("threshold")."""
+    from core.registry import config_fields
 
-    config_fields = field_types(spec.config_cls)
-    option_fields = field_types(spec.options_cls)
+    cfg_fields = config_fields(spec.config_cls)
+    opt_fields = config_fields(spec.options_cls)
     config: dict[str, Any] = {}
     options: dict[str, Any] = {}
     for pair in pairs:
@@ -181,13 +180,17 @@ def split_options(pairs: Sequence[str], spec: Any) -> tuple[dict[str, Any], dict
         key = key.strip().replace("-", "_")
         if not sep:
             raise CLIError(f"--option {pair!r}: expected KEY=VALUE")
-        if key in option_fields:
-            options[key] = checked_value(spec.options_cls, key, parse_value(option_fields[key], value, key), key)
-        elif key in config_fields:
-            config[key] = checked_value(spec.config_cls, key, parse_value(config_fields[key], value, key), key)
-        else:
-            known = sorted(set(config_fields) | set(option_fields))
-            raise CLIError(f"--option {key!r}: method {spec.name!r} knows {', '.join(known)}")
+        if key in opt_fields:
+            f = opt_fields[key]
+            options[key] = checked_value(f.owner, f.name, parse_value(f.tp, value, key), key)
+            continue
+        matches = [p for p in cfg_fields if p == key] or [p for p in cfg_fields if p.endswith("." + key)]
+        if len(matches) != 1:
+            known = sorted(set(cfg_fields) | set(opt_fields))
+            why = "is ambiguous" if matches else "is unknown"
+            raise CLIError(f"--option {key!r} {why}: method {spec.name!r} knows {', '.join(known)}")
+        f = cfg_fields[matches[0]]
+        config[f.path] = checked_value(f.owner, f.name, parse_value(f.tp, value, key), key)
     return config, options
 
 
@@ -234,15 +237,14 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
         for name in methods:
             spec = get_method(name)
             mp = msub.add_parser(name, help=(spec.__doc__ or name).strip().splitlines()[0],
-                                 description=f"Train {name}. Method options set fields of "
-                                 f"{spec.config_cls.__name__}; --lr/--batch-size set both.")
+                                 description=f"Train {name}. Trainer options hold the optimiser "
+                                 f"(defaults: the method's {spec.train_defaults}); method options set "
+                                 f"fields of {spec.config_cls.__name__} by concern (--model.*, ...).")
             _train_common(mp)
-            from core.trainer import TrainConfig
 
             add_config_options(
                 mp.add_argument_group(f"{name} options ({spec.config_cls.__name__})"),
                 spec.config_cls, "method.",
-                skip=[f.name for f in dataclasses.fields(TrainConfig)],
             )
 
     rec = sub.add_parser(
@@ -348,9 +350,18 @@ def check_train_out(out: Path, dataset: Any) -> None:
                           f"{', ...' if len(foreign) > 3 else ''}); choose a new or empty --out")
 
 
+def _get_path(doc: dict[str, Any], path: str) -> Any:
+    """``doc["model"]["c_dim"]`` for path "model.c_dim" (None where it is absent)."""
+    for part in path.split("."):
+        if not isinstance(doc, dict):
+            return None
+        doc = doc.get(part)  # type: ignore[assignment]
+    return doc
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from core.checkpoint import LAST, CheckpointError, load_checkpoint
-    from core.registry import get_method
+    from core.registry import get_method, replace_paths
     from core.trainer import RUNTIME_FIELDS, TrainConfig, Trainer
 
     spec = get_method(args.method)
@@ -368,7 +379,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         saved_train, saved_method = doc["train_config"], doc["method_config"]
         fixed = sorted(k for k, v in train_opts.items()
                        if k not in RUNTIME_FIELDS and saved_train.get(k) != v)
-        fixed += sorted(k for k, v in method_opts.items() if saved_method.get(k) != v)
+        fixed += sorted(k for k, v in method_opts.items() if _get_path(saved_method, k) != v)
         train_opts = {k: v for k, v in train_opts.items() if k in RUNTIME_FIELDS}
         if fixed:
             raise CLIError(
@@ -381,10 +392,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         dataset = _open_dataset(args.dataset, None, "train")
         check_train_out(out, dataset)
-        # Options named like trainer fields (lr, batch_size) set both, so the saved method config
-        # tells the truth about the run.
-        shared = {k: v for k, v in train_opts.items() if k in {f.name for f in dataclasses.fields(spec.config_cls)}}
-        config = dataclasses.replace(spec.config_cls(), **method_opts, **shared)
+        config = replace_paths(spec.config_cls(), method_opts)
         train = TrainConfig(**train_opts, out=str(out), progress_bar=bar)
         trainer = Trainer(spec, dataset, train, config, on_progress=progress)
     summary = trainer.fit()
@@ -403,6 +411,7 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
     """(trained model, dataset, method-config, options) from --checkpoint/--dataset/--option."""
     import torch
 
+    from core.registry import replace_paths
     from core.trainer import load_trained
 
     if args.threads:
@@ -411,194 +420,32 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
     dataset = _open_dataset(args.dataset, trained.checkpoint.get("dataset", {}).get("root"),
                             args.command)
     config_over, option_over = split_options(args.option, trained.spec)
-    config = dataclasses.replace(trained.config, **config_over)
-    options = dataclasses.replace(trained.spec.options_cls(), **option_over)
+    config = replace_paths(trained.config, config_over)
+    options = replace_paths(trained.spec.options_cls(), option_over)
     return trained, dataset, config, options
 
 
-def _check_instances(instances: list[Any], preview_view: int | None = None) -> None:
-    """Read each instance's point data and cameras now, so bad input fails before writing."""
-    from core.data import load_shape
-    from datagen.dataset import CAMERAS, DatasetError
-
-    for inst in instances:
-        load_shape(inst)
-        views = inst.views()
-        if preview_view is not None and views and preview_view >= len(views):
-            raise DatasetError(inst.path(CAMERAS), f"has {len(views)} views; --preview-view "
-                               f"{preview_view} does not exist (0 to {len(views) - 1})")
-
-
-def bundle_targets(out: Path, dataset: Any, instances: list[Any], single: bool) -> list[Path]:
-    """Where each instance's bundle goes, each checked now (before any work): a new or empty
-    folder or a bundle of ours, outside the dataset, and (for several) inside ``out``."""
-    from core.bundle import check_bundle_out
-    from datagen.dataset import check_replaceable, resolve_inside
-
-    if single:
-        return [check_bundle_out(out, dataset)]
-    check_replaceable(out, _anything, "folder of bundles", inputs=(dataset.root,))
-    targets = [resolve_inside(out, inst.id, out, "bundle folder") for inst in instances]
-    for target in targets:
-        check_bundle_out(target, dataset)
-    return targets
-
-
-EVAL_KIND = "neural-scenes-evaluation"
-
-
-def is_evaluation(out: Path) -> bool:
-    """Whether ``out/metrics.json`` is an evaluation of ours (so eval may replace it)."""
-    try:
-        doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(doc, dict) and (
-        doc.get("kind") == EVAL_KIND or {"method", "split", "instances", "mean"} <= set(doc)
-    )
-
-
-def check_eval_out(out: Path, dataset: Any) -> None:
-    """eval's --out: outside the dataset, not a file, and any metrics.md/metrics.json in it ours."""
-    from datagen.dataset import OutputError, check_replaceable
-
-    check_replaceable(out, _anything, "evaluation", inputs=(dataset.root,))
-    present = [n for n in ("metrics.json", "metrics.md") if (out / n).exists()]
-    if present and not is_evaluation(out):
-        raise OutputError(out / present[0], "exists and is not an evaluation this command wrote; "
-                          "refusing to replace it: choose another --out")
-
-
-def _reconstruct_one(trained: Any, inst: Any, config: Any, options: Any, with_metrics: bool,
-                     n_samples: int) -> tuple[Any, dict[str, Any]]:
-    from core.bundle import reconstruction_metrics
-
-    rec = trained.spec.reconstruct(trained.model, inst, config, options, trained.device)
-    metrics = reconstruction_metrics(rec.mesh, inst, n_samples=n_samples) if with_metrics else {}
-    return rec, metrics
-
-
-def _bundle_for(trained: Any, dataset: Any, inst: Any, rec: Any, metrics: dict[str, Any],
-                config: Any, options: Any, out: Path, preview_view: int = 0) -> Path:
-    from core.bundle import write_bundle
-    from core.registry import config_to_dict
-
-    train_cfg = trained.checkpoint.get("train_config", {})
-    return write_bundle(
-        out,
-        method=trained.spec.name,
-        dataset=dataset,
-        instance=inst,
-        mesh=rec.mesh,
-        metrics=metrics,
-        config={"method": config_to_dict(config), "options": config_to_dict(options),
-                "train": train_cfg},
-        seed=train_cfg.get("seed"),
-        extras=rec.extras,
-        source={"checkpoint": str(Path(trained.path).resolve()),
-                "checkpoint_iteration": int(trained.checkpoint["iteration"])},
-        views=rec.views,
-        preview_view=preview_view,
-    )
-
-
 def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from core import evaluate
+
     trained, dataset, config, options = _load_for_inference(args)
     ids = args.instance if args.instance else dataset.split(args.split)
     instances = [dataset.instance(i) for i in ids]
     if not instances:
         raise CLIError(f"{dataset.root}: split {args.split!r} holds no instances")
     single = args.instance is not None and len(args.instance) == 1
-    targets = bundle_targets(Path(args.out), dataset, instances, single)
-    trained.spec.check_reconstruction(config, options)
-    _check_instances(instances, args.preview_view)
-    progress = progress_printer(args.progress_lines)
-    for k, (inst, target) in enumerate(zip(instances, targets, strict=True)):
-        rec, metrics = _reconstruct_one(trained, inst, config, options, not args.no_metrics,
-                                        args.n_samples)
-        _bundle_for(trained, dataset, inst, rec, metrics, config, options, target, args.preview_view)
-        note = f" iou {metrics['iou']:.3f}" if "iou" in metrics else ""
-        if progress:
-            progress(k + 1, len(instances), f"reconstructed {inst.id}{note}")
-        print(f"{inst.id}: {len(rec.mesh.faces)} faces{note} -> {target}")
+    targets = evaluate.bundle_targets(Path(args.out), dataset, instances, single)
+    evaluate.prepare(trained, instances, config, options, args.preview_view)
+    evaluate.reconstruct_instances(
+        trained, dataset, instances, targets, config, options, with_metrics=not args.no_metrics,
+        n_samples=args.n_samples, preview_view=args.preview_view,
+        progress=progress_printer(args.progress_lines), report=print,
+    )
     return 0
 
 
-#: (key in the metrics dict, column title) of metrics.md.
-EVAL_COLUMNS = (
-    ("iou", "IoU"),
-    ("chamfer_l1", "Chamfer-L1"),
-    ("accuracy", "Accuracy"),
-    ("completeness", "Completeness"),
-    ("normal_consistency", "NC"),
-    ("fscore@0.005", "F@0.5%"),
-    ("fscore@0.01", "F@1%"),
-    ("fscore@0.02", "F@2%"),
-)
-
-
-def _mean_of(rows: list[dict[str, Any]]) -> dict[str, float | None]:
-    """Per-key mean of the numeric (not bool, not None) values of ``rows``."""
-    import numpy as np
-
-    keys = sorted({k for m in rows for k, v in m.items()
-                   if isinstance(v, (int, float)) and not isinstance(v, bool)})
-    out: dict[str, float | None] = {}
-    for key in keys:
-        vals = [m[key] for m in rows
-                if isinstance(m.get(key), (int, float)) and not isinstance(m.get(key), bool)]
-        out[key] = float(np.mean(vals)) if vals else None
-    return out
-
-
-def summarise(per: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """The eval summary: ``mean`` over the non-empty reconstructions, ``mean_penalised`` over all
-    (an empty mesh counted at the worst-case values core.metrics gives it: distances sqrt(3),
-    IoU, normal consistency and F-scores 0), and ``n_empty``. One empty mesh would otherwise
-    dominate the Chamfer mean (sqrt(3) against a few hundredths), so the two are never mixed."""
-    rows = list(per.values())
-    kept = [m for m in rows if not m.get("empty_mesh")]
-    return {"mean": _mean_of(kept), "mean_penalised": _mean_of(rows),
-            "n_empty": len(rows) - len(kept), "n_instances": len(rows)}
-
-
-def metrics_markdown(doc: dict[str, Any]) -> str:
-    """metrics.md: one row per instance, the mean over non-empty meshes and the penalised mean."""
-    def cell(v: Any) -> str:
-        return "n/a" if v is None else f"{v:.4f}"
-
-    head = "| instance | " + " | ".join(t for _, t in EVAL_COLUMNS) + " |"
-    rule = "|---|" + "---:|" * len(EVAL_COLUMNS)
-    rows = [
-        f"| {iid}{' (empty)' if m.get('empty_mesh') else ''} | "
-        + " | ".join(cell(m.get(k)) for k, _ in EVAL_COLUMNS) + " |"
-        for iid, m in doc["instances"].items()
-    ]
-    n, n_empty = len(doc["instances"]), doc.get("n_empty", 0)
-    means = doc.get("mean_penalised", doc["mean"])
-    rows.append(f"| **mean** ({n - n_empty} non-empty) | "
-                + " | ".join(cell(doc["mean"].get(k)) for k, _ in EVAL_COLUMNS) + " |")
-    rows.append(f"| penalised mean (all {n}) | "
-                + " | ".join(cell(means.get(k)) for k, _ in EVAL_COLUMNS) + " |")
-    return "\n".join([
-        f"# {doc['method']} on {doc['split']} ({n} instances, {n_empty} empty)",
-        "",
-        f"Checkpoint `{doc['checkpoint']}` (iteration {doc['checkpoint_iteration']}), dataset "
-        f"`{doc['dataset']}`. Canonical object frame (longest side 1); Chamfer-L1 = (accuracy + "
-        "completeness) / 2, not x10; F-score thresholds in that frame's units. The mean is over "
-        "the non-empty reconstructions; the penalised mean counts each empty mesh at the worst "
-        "values (accuracy and completeness sqrt(3), IoU, NC and F-scores 0), this project's "
-        "convention.",
-        "",
-        head, rule, *rows, "",
-    ])
-
-
 def cmd_eval(args: argparse.Namespace) -> int:
-    from core.bundle import json_safe
-    from core.registry import config_to_dict
-    from datagen.dataset import atomic_write_bytes
-    from datagen.provenance import versions
+    from core import evaluate
 
     trained, dataset, config, options = _load_for_inference(args)
     instances = dataset.instances(args.split)
@@ -607,50 +454,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if not instances:
         raise CLIError(f"{dataset.root}: split {args.split!r} holds no instances")
     out = Path(args.out)
-    check_eval_out(out, dataset)
-    if args.bundles:
-        bundle_targets(out / "bundles", dataset, instances, False)
-    trained.spec.check_reconstruction(config, options)
-    _check_instances(instances)
-    progress = progress_printer(args.progress_lines)
-    per: dict[str, dict[str, Any]] = {}
-    for k, inst in enumerate(instances):
-        t0 = time.perf_counter()
-        rec, metrics = _reconstruct_one(trained, inst, config, options, True, args.n_samples)
-        metrics["seconds"] = time.perf_counter() - t0
-        metrics["faces"] = len(rec.mesh.faces)
-        per[inst.id] = json_safe({**metrics, **{f"reconstruction_{k2}": v for k2, v in rec.extras.items()}})
-        if args.bundles:
-            _bundle_for(trained, dataset, inst, rec, metrics, config, options,
-                        out / "bundles" / inst.class_name / inst.name)
-        if progress:
-            progress(k + 1, len(instances), f"evaluated {inst.id} iou {metrics['iou']:.3f}")
-    summary = summarise(per)
-    doc = {
-        "kind": EVAL_KIND,
-        "method": trained.spec.name,
-        "checkpoint": str(Path(args.checkpoint).resolve()),
-        "checkpoint_iteration": int(trained.checkpoint["iteration"]),
-        "dataset": str(dataset.root.resolve()),
-        "split": args.split,
-        "config": {"method": config_to_dict(config), "options": config_to_dict(options)},
-        "n_samples": args.n_samples,
-        "instances": per,
-        **summary,
-        "versions": versions(),
-    }
-    doc = json_safe(doc)
-    atomic_write_bytes(out / "metrics.md", metrics_markdown(doc).encode())
-    atomic_write_bytes(out / "metrics.json", (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
+    doc = evaluate.evaluate_instances(
+        trained, dataset, instances, args.split, config, options, out, n_samples=args.n_samples,
+        bundles=args.bundles, checkpoint=args.checkpoint,
+        progress=progress_printer(args.progress_lines),
+    )
     m = doc["mean"]
 
     def show(key: str) -> str:
         return "n/a" if m.get(key) is None else f"{m[key]:.4f}"
 
-    print(f"{trained.spec.name} on {args.split} ({len(per)} instances, {doc['n_empty']} empty; "
-          f"means over the non-empty): IoU {show('iou')}, "
-          f"Chamfer-L1 {show('chamfer_l1')}, NC {show('normal_consistency')}, "
-          f"F@1% {show('fscore@0.01')} -> {out / 'metrics.md'}")
+    shown = ", ".join(f"{title} {show(key)}" for key, title in evaluate.eval_columns(doc["produces"])
+                      if key in ("iou", "chamfer_l1", "normal_consistency", "fscore@0.01", "psnr", "ssim"))
+    print(f"{trained.spec.name} on {args.split} ({len(doc['instances'])} instances, {doc['n_empty']} "
+          f"empty; means over the non-empty): {shown} -> {out / 'metrics.md'}")
     return 0
 
 
@@ -691,6 +508,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from core.registry import available_methods
 
             methods = available_methods()
+            if len(argv) > 1 and not argv[1].startswith("-") and argv[1] not in methods:
+                from core.registry import get_method
+
+                get_method(argv[1])  # names a module that failed to import, with its error
         args = build_parser(methods).parse_args(argv)
         return COMMANDS[args.command](args)
     except SystemExit as e:  # argparse: --help (0) or a usage error (2), already printed

@@ -64,9 +64,12 @@ def noisy_subsample(
     return out
 
 
-def _check_points(instance: Instance, p: Points) -> None:
+def load_points(instance: Instance) -> Points:
+    """The instance's ``points.npz``, refusing one without query points."""
+    p = instance.load_points()
     if len(p.points) == 0:
         raise DatasetError(instance.path(POINTS), "holds no query points")
+    return p
 
 
 @dataclass
@@ -85,8 +88,7 @@ class ShapeArrays:
 def load_shape(instance: Instance) -> ShapeArrays:
     """Read and check ``points.npz`` and ``pointcloud.npz``; :class:`DatasetError` (naming the
     file) when either is missing, malformed, empty or holds NaN/inf."""
-    p = instance.load_points()
-    _check_points(instance, p)
+    p = load_points(instance)
     pc: PointCloud = instance.load_pointcloud()  # the reader rejects empty and non-finite clouds
     return ShapeArrays(
         points=p.points,

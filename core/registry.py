@@ -7,14 +7,24 @@ the ``core.methods`` package, so a new file (``core/methods/convonet.py``) is fo
 
 A spec says:
 
-- ``config_cls``: the method's dataclass config (model, data and extraction settings). It is
-  stored inside checkpoints as a plain dict and becomes ``--option`` flags of ``train METHOD``.
+- ``config_cls``: the method's dataclass config, nested by concern (``model``, ``data``,
+  ``extraction``: dataclass fields holding dataclasses). It is stored inside checkpoints as a
+  plain dict and each leaf becomes an option of ``train METHOD`` (``--model.c-dim 128``).
+- ``train_defaults``: the method's optimiser settings (optimizer, lr, schedule, batch size); the
+  trainer's config (:class:`core.trainer.TrainConfig`) is their one home and takes these where
+  the user gave nothing.
+- ``train_inputs`` / ``reconstruct_inputs``: what it reads per instance, from :data:`INPUTS`
+  ("points", "pointcloud", "views", "mesh"); the CLI checks a dataset against them before any
+  work (:func:`core.evaluate.check_inputs`). ``produces``: "mesh", "images" or both.
 - ``build_model(config) -> nn.Module`` and ``build_datasets(dataset, config, train)``.
 - ``training_step(model, batch) -> (loss, stats)`` (default: ``model.loss(batch)``).
 - ``validate(model, dataset, config, device) -> {metric: value}`` and which metric selects the
   best model (``val_metric``, ``val_mode`` "max" for IoU/PSNR, "min" for losses/distances).
 - ``reconstruct(model, instance, config, options, device) -> Reconstruction``: a mesh in the
-  instance's canonical object frame, plus whatever else the method produces.
+  instance's canonical object frame and/or rendered images of the instance's views.
+- ``evaluate(instance, reconstruction, n_samples) -> {metric: value}``: default mesh metrics for
+  a mesh (:func:`core.evaluate.mesh_scores`) and PSNR/SSIM for images
+  (:func:`core.evaluate.image_scores`), whichever the method produces.
 
 This module imports neither torch nor numpy, so listing methods and building the CLI stay cheap
 until a method's own module is imported.
@@ -46,6 +56,14 @@ METHODS_PACKAGE = "core.methods"
 
 VAL_MODES = ("max", "min")
 
+#: What a method may read per instance: points.npz (occupancy samples), pointcloud.npz (surface
+#: samples with normals), the posed views (cameras.json and each view's RGB image), mesh.ply.
+INPUTS = ("points", "pointcloud", "views", "mesh")
+#: What a reconstruction may hold: a mesh (canonical frame), images (the instance's views).
+OUTPUTS = ("mesh", "images")
+#: The settings ``train_defaults`` may give (every other trainer setting is the user's).
+OPTIMISER_SETTINGS = ("optimizer", "lr", "lr_schedule", "lr_step", "lr_gamma", "weight_decay", "batch_size")
+
 
 class RegistryError(ValueError):
     """An unknown method, a clashing registration, or a config that does not fit its method."""
@@ -61,13 +79,16 @@ class Reconstruction:
     """What ``MethodSpec.reconstruct`` returns.
 
     mesh: ``trimesh.Trimesh`` in the instance's canonical object frame (the frame of points.npz
-        and pointcloud.npz; world = canonical * scale + loc), outward normals. May be empty.
+        and pointcloud.npz; world = canonical * scale + loc), outward normals. May be empty;
+        None for a method that produces images only.
     extras: plain JSON-able facts about the run (seconds, points evaluated, extraction method),
         recorded in the bundle's ``bundle.json``.
-    views: optional rendered images, name -> (H, W, 3) float in [0, 1], written to ``views/``.
+    views: rendered images, name -> (H, W, 3) float in [0, 1], written to ``views/``. A name that
+        is a view index of the instance ("000003") is that view's camera, and image metrics
+        compare it with that view's ground truth.
     """
 
-    mesh: trimesh.Trimesh
+    mesh: trimesh.Trimesh | None = None
     extras: dict[str, Any] = field(default_factory=dict)
     views: dict[str, Any] = field(default_factory=dict)
 
@@ -81,9 +102,11 @@ class MethodSpec:
     options_cls: ClassVar[type] = NoOptions
     val_metric: ClassVar[str] = "iou"
     val_mode: ClassVar[str] = "max"
-    #: Fallbacks when neither TrainConfig nor the method config sets them.
-    default_lr: ClassVar[float] = 1e-4
-    default_batch_size: ClassVar[int] = 32
+    #: The method's optimiser settings (keys of :data:`OPTIMISER_SETTINGS`), the paper's values.
+    train_defaults: ClassVar[dict[str, Any]] = {"optimizer": "adam", "lr": 1e-4, "batch_size": 32}
+    train_inputs: ClassVar[tuple[str, ...]] = ()
+    reconstruct_inputs: ClassVar[tuple[str, ...]] = ()
+    produces: ClassVar[tuple[str, ...]] = ("mesh",)
 
     def build_model(self, config: Any) -> nn.Module:
         raise NotImplementedError
@@ -121,13 +144,20 @@ class MethodSpec:
         """Raise :class:`RegistryError` for settings that cannot run (a grid that cannot fit in
         memory), before any work starts. Field bounds are checked already (:func:`check_config`)."""
 
-    # The trainer asks these; a method config with ``lr`` / ``batch_size`` fields wins over the
-    # class defaults, and TrainConfig values given explicitly win over both.
-    def lr(self, config: Any) -> float:
-        return float(getattr(config, "lr", self.default_lr))
+    def evaluate(self, instance: Instance, reconstruction: Reconstruction, n_samples: int = 100_000,
+                 ) -> dict[str, Any]:
+        """Metrics of one reconstruction against the instance's ground truth: mesh metrics when
+        the method produces a mesh, PSNR/SSIM when it produces images (both for both)."""
+        from core.evaluate import image_scores, mesh_scores
 
-    def batch_size(self, config: Any) -> int:
-        return int(getattr(config, "batch_size", self.default_batch_size))
+        out: dict[str, Any] = {}
+        if "mesh" in self.produces:
+            if reconstruction.mesh is None:
+                raise RegistryError(f"method {self.name!r} produces a mesh but returned none")
+            out.update(mesh_scores(reconstruction.mesh, instance, n_samples))
+        if "images" in self.produces:
+            out.update(image_scores(reconstruction.views, instance))
+        return out
 
 
 _REGISTRY: dict[str, MethodSpec] = {}
@@ -146,6 +176,17 @@ def register_method(name: str) -> Callable[[type[MethodSpec]], type[MethodSpec]]
         for attr in ("config_cls", "options_cls"):
             if not dataclasses.is_dataclass(getattr(cls, attr)):
                 raise RegistryError(f"method {name!r}: {attr} must be a dataclass")
+        for attr, allowed in (("train_inputs", INPUTS), ("reconstruct_inputs", INPUTS),
+                              ("produces", OUTPUTS)):
+            bad = sorted(set(getattr(cls, attr)) - set(allowed))
+            if bad:
+                raise RegistryError(f"method {name!r}: {attr} {bad} not in {allowed}")
+        if not cls.produces:
+            raise RegistryError(f"method {name!r}: produces nothing (expected some of {OUTPUTS})")
+        bad = sorted(set(cls.train_defaults) - set(OPTIMISER_SETTINGS))
+        if bad:
+            raise RegistryError(f"method {name!r}: train_defaults {bad} are not optimiser settings "
+                                f"({', '.join(OPTIMISER_SETTINGS)})")
         existing = _REGISTRY.get(name)
         # Re-importing the same module (importlib.reload, pytest) re-registers the same class name.
         if existing is not None and type(existing).__qualname__ != cls.__qualname__:
@@ -185,10 +226,21 @@ def available_methods() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def import_errors() -> dict[str, str]:
+    """Method modules that failed to import: module name -> "ErrorType: message"."""
+    discover()
+    return dict(_IMPORT_ERRORS)
+
+
 def get_method(name: str) -> MethodSpec:
-    """The registered spec of ``name``; :class:`RegistryError` lists the known ones otherwise."""
+    """The registered spec of ``name``; :class:`RegistryError` otherwise, naming the module of
+    that name and its error when ``core/methods/<name>.py`` failed to import, else listing the
+    known methods (and every module that failed)."""
     discover()
     spec = _REGISTRY.get(name)
+    module = f"{METHODS_PACKAGE}.{name.replace('-', '_')}"
+    if spec is None and module in _IMPORT_ERRORS:
+        raise RegistryError(f"method {name!r}: its module {module} failed to import: {_IMPORT_ERRORS[module]}")
     if spec is None:
         msg = f"unknown method {name!r}; available: {', '.join(sorted(_REGISTRY)) or 'none'}"
         if _IMPORT_ERRORS:
@@ -258,17 +310,76 @@ def check_config(config: Any, source: str | None = None) -> Any:
     return config
 
 
+def _is_config_class(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
 def config_from_dict(cls: type, values: dict[str, Any], source: str = "config") -> Any:
-    """Rebuild a dataclass from a plain dict; unknown keys raise :class:`RegistryError` naming
-    ``source`` (a config from a newer or different method must not be half-applied). Missing keys
-    take the field defaults, so configs saved before a field was added still load."""
+    """Rebuild a dataclass from a plain dict (nested dataclass fields from nested dicts); unknown
+    keys raise :class:`RegistryError` naming ``source`` (a config from a newer or different
+    method must not be half-applied). Missing keys take the field defaults, so configs saved
+    before a field was added still load."""
     if not isinstance(values, dict):
         raise RegistryError(f"{source}: expected a dict of settings, got {type(values).__name__}")
     known = field_types(cls)
     unknown = sorted(set(values) - set(known))
     if unknown:
         raise RegistryError(f"{source}: unknown settings {unknown} for {cls.__name__}")
+    kwargs = {
+        k: config_from_dict(known[k], v, f"{source}.{k}") if _is_config_class(known[k]) else v
+        for k, v in values.items()
+    }
     try:
-        return cls(**values)
+        return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise RegistryError(f"{source}: {e}") from None
+
+
+@dataclass(frozen=True)
+class ConfigField:
+    """One leaf setting of a (possibly nested) config: ``path`` "model.c_dim", the dataclass
+    ``owner`` that declares it, its ``name`` there, its type ``tp`` and its default."""
+
+    path: str
+    owner: type
+    name: str
+    tp: Any
+    default: Any
+
+
+def config_fields(cls: type, prefix: str = "") -> dict[str, ConfigField]:
+    """Every leaf field of dataclass ``cls``, nested dataclasses flattened to dotted paths
+    ("model.c_dim"), in declaration order. The CLI makes one option of each."""
+    out: dict[str, ConfigField] = {}
+    types = field_types(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        tp = types[f.name]
+        if _is_config_class(tp):
+            out.update(config_fields(tp, f"{prefix}{f.name}."))
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
+            )
+            out[prefix + f.name] = ConfigField(prefix + f.name, cls, f.name, tp, default)
+    return out
+
+
+def replace_paths(config: Any, values: dict[str, Any]) -> Any:
+    """A copy of ``config`` with dotted-path settings replaced ({"model.c_dim": 16}); every
+    changed dataclass runs its ``__post_init__`` checks again."""
+    direct: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for path, value in values.items():
+        head, dot, rest = path.partition(".")
+        if dot:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            direct[head] = value
+    for head, sub in nested.items():
+        direct[head] = replace_paths(getattr(config, head), sub)
+    try:
+        return dataclasses.replace(config, **direct) if direct else config
+    except TypeError as e:
+        raise RegistryError(f"{type(config).__name__}: {e}") from None

@@ -1,4 +1,8 @@
-"""One trainer for every registered method: Adam, validation with model selection, exact resume.
+"""One trainer for every registered method: its optimiser, validation with model selection, exact resume.
+
+The optimiser settings (optimizer, lr, lr schedule, weight decay, batch size) live in
+:class:`TrainConfig` only: a field left None takes the method's ``train_defaults`` (the paper's
+values), and the resolved values are what checkpoints and config.json record.
 
 Out directory::
 
@@ -54,6 +58,7 @@ from core.data import StreamBatchSampler, to_device
 from core.device import resolve_device
 from core.registry import (
     MethodSpec,
+    RegistryError,
     bounded,
     check_config,
     config_from_dict,
@@ -83,7 +88,11 @@ class TrainConfig:
     """Settings of the shared trainer (the method's own settings live in its config).
 
     iterations: optimizer steps in total (a resumed run continues to this count).
-    batch_size, lr: None takes the method config's ``batch_size`` / ``lr`` (the paper's values).
+    optimizer: "adam" | "adamw" | "sgd" (momentum 0.9). lr: the initial learning rate.
+    lr_schedule: "constant" | "step" (times ``lr_gamma`` every ``lr_step`` iterations) |
+        "cosine" (to 0 at ``iterations``). weight_decay: L2 / decoupled decay. batch_size: shapes
+        (or rays, per method) per step. None in any of these takes the method's
+        ``train_defaults``, then :data:`OPTIMISER_FALLBACKS`.
     validate_every, checkpoint_every, log_every: in iterations; 0 disables validation/logging.
         The last iteration always validates, logs and checkpoints.
     seed: seeds model initialisation, the batch order and every per-item random draw.
@@ -101,7 +110,12 @@ class TrainConfig:
 
     iterations: int = bounded(10_000, ge=1)
     batch_size: int | None = bounded(None, ge=1)
+    optimizer: str | None = None
     lr: float | None = bounded(None, gt=0)
+    lr_schedule: str | None = None
+    lr_step: int | None = bounded(None, ge=1)
+    lr_gamma: float | None = bounded(None, gt=0, le=1)
+    weight_decay: float | None = bounded(None, ge=0)
     validate_every: int = bounded(1_000, ge=0)
     checkpoint_every: int = bounded(1_000, ge=0)
     log_every: int = bounded(10, ge=0)
@@ -118,6 +132,46 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_config(self)
+        if self.optimizer is not None and self.optimizer not in OPTIMIZERS:
+            raise RegistryError(f"TrainConfig.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.lr_schedule is not None and self.lr_schedule not in LR_SCHEDULES:
+            raise RegistryError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+
+
+OPTIMIZERS = ("adam", "adamw", "sgd")
+LR_SCHEDULES = ("constant", "step", "cosine")
+#: What an optimiser setting is when neither the user nor the method gives it.
+OPTIMISER_FALLBACKS: dict[str, Any] = {
+    "optimizer": "adam", "lr": 1e-4, "lr_schedule": "constant", "lr_step": 100_000, "lr_gamma": 0.1,
+    "weight_decay": 0.0, "batch_size": 32,
+}
+
+
+def resolve_optimiser(train: TrainConfig, spec: MethodSpec) -> TrainConfig:
+    """``train`` with every optimiser setting filled: the user's value, else the method's
+    ``train_defaults``, else :data:`OPTIMISER_FALLBACKS`."""
+    filled = {k: getattr(train, k) if getattr(train, k) is not None
+              else spec.train_defaults.get(k, OPTIMISER_FALLBACKS[k]) for k in OPTIMISER_FALLBACKS}
+    return replace(train, **filled)
+
+
+def build_optimizer(params: Any, train: TrainConfig) -> torch.optim.Optimizer:
+    """The optimiser of a resolved :class:`TrainConfig`."""
+    if train.optimizer == "adam":
+        return torch.optim.Adam(params, lr=train.lr, weight_decay=train.weight_decay)
+    if train.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=train.lr, weight_decay=train.weight_decay)
+    return torch.optim.SGD(params, lr=train.lr, momentum=0.9, weight_decay=train.weight_decay)
+
+
+def lr_at(train: TrainConfig, iteration: int) -> float:
+    """The learning rate of step ``iteration`` (0-based) under the config's schedule. A pure
+    function of the iteration, so a resumed run follows the same curve."""
+    if train.lr_schedule == "step":
+        return float(train.lr) * float(train.lr_gamma) ** (iteration // int(train.lr_step))
+    if train.lr_schedule == "cosine":
+        return float(train.lr) * 0.5 * (1.0 + math.cos(math.pi * min(iteration, train.iterations) / train.iterations))
+    return float(train.lr)
 
 
 #: TrainConfig fields that describe the run's environment, not the optimisation: a resumed run
@@ -177,10 +231,7 @@ class Trainer:
         self.dataset = dataset
         self.config = config
         self.on_progress = on_progress
-        if train.batch_size is None:
-            train = replace(train, batch_size=self.spec.batch_size(config))
-        if train.lr is None:
-            train = replace(train, lr=self.spec.lr(config))
+        train = resolve_optimiser(train, self.spec)
         self.train_config = train
         self.out = Path(train.out)
         if train.threads:
@@ -195,8 +246,13 @@ class Trainer:
 
         if checkpoint is None:
             seed_everything(train.seed)
-        # Datasets first: they read (and check) every file, so a bad dataset fails before the
-        # out directory exists.
+        # Inputs first: every file the method declares it reads, for the train and val splits,
+        # so a bad dataset fails (naming the file) before the out directory exists.
+        from core.evaluate import check_inputs
+
+        ids = dataset.split("train") + (dataset.split("val") if dataset.has_split("val") else [])
+        check_inputs([dataset.instance(i) for i in ids], self.spec.train_inputs,
+                     f"{self.spec.name} training")
         self.datasets = self.spec.build_datasets(dataset, config, train)
         if len(self.datasets["train"]) == 0:
             raise TrainingError(f"{dataset.root}: the train split holds no instances")
@@ -204,7 +260,7 @@ class Trainer:
         if self.val_set is not None and len(self.val_set) == 0:
             self.val_set = None
         self.model = self.spec.build_model(config).to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=train.lr)
+        self.optimizer = build_optimizer(self.model.parameters(), train)
         self.iteration = 0
         self.elapsed = 0.0
         self.best: dict[str, Any] = {
@@ -390,6 +446,8 @@ class Trainer:
                         f"the loss became {float(loss.detach())} at iteration {self.iteration + 1}; "
                         "lower --lr or check the dataset"
                     )
+                for group in self.optimizer.param_groups:
+                    group["lr"] = lr_at(tc, self.iteration)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if tc.grad_clip:

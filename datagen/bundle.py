@@ -55,10 +55,13 @@ class Bundle:
         return None if rel is None else resolve_inside(self.root, rel, self.root / BUNDLE, f"files[{key!r}]")
 
     @property
-    def mesh_path(self) -> Path:
-        path = self.file("mesh")
-        assert path is not None  # validated on read
-        return path
+    def mesh_path(self) -> Path | None:
+        """The reconstruction's mesh, or None for a bundle of a method that renders images only."""
+        return self.file("mesh")
+
+    def view_images(self) -> dict[str, Path]:
+        """Rendered views, name -> file (``files`` keys ``view_<name>``)."""
+        return {k[len("view_"):]: self.root / rel for k, rel in self.files.items() if k.startswith("view_")}
 
     def views(self) -> list[View]:
         path = self.file("cameras")
@@ -131,8 +134,8 @@ def read_bundle(root: str | os.PathLike[str]) -> Bundle:
         )
     method = _require(doc, "method", str, path)
     files = _require(doc, "files", dict, path)
-    if "mesh" not in files:
-        raise DatasetError(path, "files must name a 'mesh'")
+    if "mesh" not in files and not any(k.startswith("view_") for k in files):
+        raise DatasetError(path, "files must name a 'mesh' or rendered views ('view_<name>')")
     for key, rel in files.items():
         if not isinstance(rel, str):
             raise DatasetError(path, f"files[{key!r}] must be a relative path inside the bundle")

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -28,26 +28,37 @@ from core.registry import bounded, check_config
 
 
 @dataclass
-class ONetConfig:
-    """Model, training and extraction settings; defaults are the paper's pointcloud config.
-
-    Small models for tests or CPU runs: lower c_dim, encoder_hidden and decoder_hidden.
-    """
+class ONetModelConfig:
+    """The network. Small models for tests or CPU runs: lower c_dim and the hidden sizes."""
 
     dim: int = bounded(3, ge=1)  # coordinates per point
     c_dim: int = bounded(512, ge=1)  # global latent size
     encoder_hidden: int = bounded(512, ge=1)  # ResnetPointnet hidden_dim (its fc_pos outputs 2x this)
     decoder_hidden: int = bounded(256, ge=1)  # DecoderCBatchNorm hidden_size
     n_blocks: int = bounded(5, ge=1)  # residual blocks in encoder and in decoder (5 in the authors' code)
-    # Training (the trainer reads these; the model itself does not)
-    lr: float = bounded(1e-4, gt=0)
-    batch_size: int = bounded(64, ge=1)
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+@dataclass
+class ONetDataConfig:
+    """What each training item holds."""
+
     n_points: int = bounded(2048, ge=1)  # query points per shape ("points_subsample")
     # The ONet paper fed 300 points; ConvONet's comparison (and issue 4) use 3,000 noisy points for
     # every method, so the baseline sees the same input as the methods measured against it.
     n_inputs: int = bounded(3000, ge=1)  # input surface points per shape ("pointcloud_n")
     input_noise: float = bounded(0.005, ge=0)  # std of Gaussian noise on input points, object-frame units
-    # Evaluation and extraction
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+@dataclass
+class ONetExtractionConfig:
+    """Occupancy threshold (validation IoU and meshes) and the MISE grid."""
+
     threshold: float = bounded(0.2, gt=0, lt=1)  # occupancy probability at the surface
     padding: float = bounded(0.1, ge=0)  # extraction box side = 1 + padding
     resolution0: int = bounded(32, ge=2)  # MISE initial grid (cells per axis)
@@ -61,6 +72,16 @@ class ONetConfig:
     def box_size(self) -> float:
         """Side of the cube, centred at the origin, in which meshes are extracted."""
         return 1.0 + self.padding
+
+
+@dataclass
+class ONetConfig:
+    """ONet's settings by concern; defaults are the paper's pointcloud config. The optimiser
+    (Adam, lr 1e-4, batch 64) is the trainer's (``ONetSpec.train_defaults``)."""
+
+    model: ONetModelConfig = field(default_factory=ONetModelConfig)
+    data: ONetDataConfig = field(default_factory=ONetDataConfig)
+    extraction: ONetExtractionConfig = field(default_factory=ONetExtractionConfig)
 
 
 class ResnetPointnet(nn.Module):
@@ -129,8 +150,9 @@ class ONet(nn.Module):
         super().__init__()
         self.config = config if config is not None else ONetConfig()
         cfg = self.config
-        self.encoder = ResnetPointnet(cfg.c_dim, cfg.dim, cfg.encoder_hidden, cfg.n_blocks)
-        self.decoder = DecoderCBatchNorm(cfg.dim, cfg.c_dim, cfg.decoder_hidden, cfg.n_blocks)
+        m = cfg.model
+        self.encoder = ResnetPointnet(m.c_dim, m.dim, m.encoder_hidden, m.n_blocks)
+        self.decoder = DecoderCBatchNorm(m.dim, m.c_dim, m.decoder_hidden, m.n_blocks)
 
     def encode(self, inputs: torch.Tensor) -> torch.Tensor:
         """inputs: (B, T, 3) surface points -> c: (B, c_dim)."""
@@ -155,7 +177,7 @@ class ONet(nn.Module):
         occ = batch["occ"].to(logits.dtype)
         loss = F.binary_cross_entropy_with_logits(logits, occ, reduction="none").sum(-1).mean()
         with torch.no_grad():
-            pred = torch.sigmoid(logits) >= self.config.threshold
+            pred = torch.sigmoid(logits) >= self.config.extraction.threshold
             gt = occ >= 0.5
             union = (pred | gt).sum().clamp(min=1)
             iou = (pred & gt).sum() / union
@@ -178,7 +200,7 @@ class ONet(nn.Module):
             raise ValueError(f"expected one shape (1, T, 3), got {tuple(inputs_t.shape)}")
         with _eval_mode(self), torch.no_grad():
             c = self.encode(inputs_t)
-        chunk = self.config.eval_batch
+        chunk = self.config.extraction.eval_batch
 
         def occupancy(points: np.ndarray) -> np.ndarray:
             pts = torch.as_tensor(np.asarray(points, dtype=np.float32), device=device)

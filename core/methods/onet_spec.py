@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -58,6 +58,10 @@ class ONetSpec(MethodSpec):
     options_cls = ONetOptions
     val_metric = "iou"
     val_mode = "max"
+    train_defaults: ClassVar[dict[str, Any]] = {"optimizer": "adam", "lr": 1e-4, "batch_size": 64}
+    train_inputs = ("points", "pointcloud")
+    reconstruct_inputs = ("pointcloud",)
+    produces = ("mesh",)
 
     def build_model(self, config: ONetConfig) -> ONet:
         return ONet(config)
@@ -65,8 +69,8 @@ class ONetSpec(MethodSpec):
     def build_datasets(
         self, dataset: Dataset, config: ONetConfig, train: Any
     ) -> dict[str, OccupancyDataset]:
-        common = {"n_inputs": config.n_inputs, "input_noise": config.input_noise, "seed": train.seed}
-        train_set = OccupancyDataset(dataset, "train", n_points=config.n_points, **common)
+        common = {"n_inputs": config.data.n_inputs, "input_noise": config.data.input_noise, "seed": train.seed}
+        train_set = OccupancyDataset(dataset, "train", n_points=config.data.n_points, **common)
         if not dataset.has_split("val"):  # no val list: train without validation (train.lst is required)
             return {"train": train_set}
         val_ids = dataset.split("val")
@@ -87,14 +91,14 @@ class ONetSpec(MethodSpec):
             item = dataset[i]
             fn = model.predict_occupancy_fn(item["inputs"][None])
             prob = fn(item["points"])
-            ious.append(volumetric_iou(prob >= config.threshold, item["occ"]))
+            ious.append(volumetric_iou(prob >= config.extraction.threshold, item["occ"]))
         return {"iou": float(np.mean(ious))}
 
     def check_reconstruction(self, config: ONetConfig, options: ONetOptions) -> None:
         from core.extract import grid_memory_problem, grid_points_per_axis
 
-        n = grid_points_per_axis(options.extraction, config.resolution0, config.upsampling_steps,
-                                 options.resolution)
+        ex = config.extraction
+        n = grid_points_per_axis(options.extraction, ex.resolution0, ex.upsampling_steps, options.resolution)
         problem = grid_memory_problem(n)
         if problem:
             raise RegistryError(f"onet {options.extraction} extraction: {problem}")
@@ -113,18 +117,19 @@ class ONetSpec(MethodSpec):
             raise ValueError(f"extraction must be one of {EXTRACTIONS}, got {options.extraction!r}")
         cloud = instance.load_pointcloud()  # rejects empty and NaN clouds, naming the file
         rng = np.random.default_rng(options.input_seed)
-        inputs = noisy_subsample(cloud.points, config.n_inputs, config.input_noise, rng)
+        inputs = noisy_subsample(cloud.points, config.data.n_inputs, config.data.input_noise, rng)
+        ex = config.extraction
         model.eval()
         t0 = time.perf_counter()
         fn = model.predict_occupancy_fn(inputs[None])
         mesh = extract_mesh(
             fn,
             method=options.extraction,  # type: ignore[arg-type]
-            resolution0=config.resolution0,
-            upsampling_steps=config.upsampling_steps,
-            threshold=config.threshold,
-            box_size=config.box_size,
-            batch=config.eval_batch,
+            resolution0=ex.resolution0,
+            upsampling_steps=ex.upsampling_steps,
+            threshold=ex.threshold,
+            box_size=ex.box_size,
+            batch=ex.eval_batch,
             resolution=options.resolution,
         )
         seconds = time.perf_counter() - t0
@@ -134,8 +139,8 @@ class ONetSpec(MethodSpec):
                 "extraction": options.extraction,
                 "n_evaluated": int(mesh.metadata.get("n_evaluated", 0)),
                 "seconds": seconds,
-                "n_inputs": config.n_inputs,
-                "input_noise": config.input_noise,
+                "n_inputs": config.data.n_inputs,
+                "input_noise": config.data.input_noise,
                 "input_seed": options.input_seed,
             },
         )

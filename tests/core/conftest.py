@@ -224,27 +224,30 @@ def synth():
     return types.SimpleNamespace(
         Shape=Shape, InstanceSpec=InstanceSpec, colour_field=colour_field, ring_views=ring_views,
         render_view=render_view, make_synthetic_dataset=make_synthetic_dataset,
-        DEFAULT_INSTANCES=DEFAULT_INSTANCES, TINY_ONET=dict(TINY_ONET),
+        DEFAULT_INSTANCES=DEFAULT_INSTANCES, TINY_ONET=dict(TINY_ONET), TINY_TRAIN=dict(TINY_TRAIN),
     )
 
 
 #: A tiny ONet (a few thousand parameters) for fast trainer and CLI tests.
-TINY_ONET = {"c_dim": 16, "encoder_hidden": 16, "decoder_hidden": 16, "n_points": 256,
-             "n_inputs": 128, "batch_size": 2, "lr": 1e-3, "resolution0": 8,
-             "upsampling_steps": 1, "eval_batch": 20_000}
+TINY_ONET = {"model.c_dim": 16, "model.encoder_hidden": 16, "model.decoder_hidden": 16,
+             "data.n_points": 256, "data.n_inputs": 128, "extraction.resolution0": 8,
+             "extraction.upsampling_steps": 1, "extraction.eval_batch": 20_000}
+#: The trainer settings the tiny ONet trains with (the paper's batch 64 would be slow here).
+TINY_TRAIN = {"lr": 1e-3, "batch_size": 2}
 
 
 @pytest.fixture()
 def tiny_onet_config():
     from core.methods.onet import ONetConfig
+    from core.registry import replace_paths
 
-    return ONetConfig(**TINY_ONET)
+    return replace_paths(ONetConfig(), TINY_ONET)
 
 
 @pytest.fixture()
 def tiny_onet_flags() -> list[str]:
     """TINY_ONET as ``train onet`` flags."""
     out = []
-    for k, v in TINY_ONET.items():
+    for k, v in {**TINY_ONET, **TINY_TRAIN}.items():
         out += [f"--{k.replace('_', '-')}", str(v)]
     return out

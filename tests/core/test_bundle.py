@@ -11,6 +11,7 @@ import trimesh
 from PIL import Image
 
 from core import bundle as cb
+from core.evaluate import mesh_scores
 from datagen import dataset as ds
 from datagen.bundle import read_bundle
 
@@ -23,7 +24,7 @@ def test_bundle_is_world_frame_with_source_cameras(synthetic_dataset: Path, tmp_
     d = ds.Dataset(synthetic_dataset)
     inst = d.instance("box/000002")
     mesh = _canonical_box(inst)
-    metrics = cb.reconstruction_metrics(mesh, inst, n_samples=20_000)
+    metrics = mesh_scores(mesh, inst, n_samples=20_000)
     out = cb.write_bundle(tmp_path / "b", method="onet", dataset=d, instance=inst, mesh=mesh,
                           metrics=metrics, config={"threshold": 0.2}, seed=3,
                           extras={"n_evaluated": np.int64(12), "bad": float("nan")})
@@ -99,7 +100,7 @@ def test_empty_reconstruction_still_makes_a_valid_bundle(synthetic_dataset: Path
     d = ds.Dataset(synthetic_dataset)
     inst = d.instance("box/000002")
     empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-    metrics = cb.reconstruction_metrics(empty, inst, n_samples=1000)
+    metrics = mesh_scores(empty, inst, n_samples=1000)
     assert metrics["empty_mesh"] is True and metrics["iou"] == 0.0
     out = cb.write_bundle(tmp_path / "b", method="onet", dataset=d, instance=inst, mesh=empty,
                           metrics=metrics, config={}, seed=0)

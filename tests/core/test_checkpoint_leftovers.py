@@ -44,7 +44,7 @@ def _assert_user_files_intact(out: Path) -> None:
 
 def _train_config(out: Path, iterations: int) -> TrainConfig:
     return TrainConfig(iterations=iterations, out=str(out), validate_every=1, checkpoint_every=1,
-                       log_every=1, val_points=500, progress_bar=False, threads=1)
+                       log_every=1, val_points=500, progress_bar=False, threads=1, lr=1e-3, batch_size=2)
 
 
 def test_stale_checkpoint_temporaries_go_at_start_and_resume(synthetic_dataset: Path, tmp_path: Path,

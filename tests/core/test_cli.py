@@ -37,9 +37,9 @@ def trained(synthetic_dataset: Path, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("cli") / "run"
     flags = []
-    for k, v in {"c_dim": 16, "encoder_hidden": 16, "decoder_hidden": 16, "n_points": 256,
-                 "n_inputs": 128, "batch_size": 2, "lr": 1e-3, "resolution0": 8,
-                 "upsampling_steps": 1}.items():
+    for k, v in {"model.c_dim": 16, "model.encoder_hidden": 16, "model.decoder_hidden": 16,
+                 "data.n_points": 256, "data.n_inputs": 128, "batch_size": 2, "lr": 1e-3,
+                 "extraction.resolution0": 8, "extraction.upsampling_steps": 1}.items():
         flags += [f"--{k.replace('_', '-')}", str(v)]
     assert _train(synthetic_dataset, out, flags, "--log-every", "2") == 0
     return out
@@ -62,8 +62,8 @@ def test_train_writes_the_run_and_progress_lines(synthetic_dataset: Path, tmp_pa
     assert log[-1]["iteration"] == 8
     # ... but changing a setting of the run is refused.
     capsys.readouterr()
-    assert _train(synthetic_dataset, out, [*tiny_onet_flags, "--c-dim", "32"], "--resume") == 1
-    assert "cannot change c_dim" in capsys.readouterr().err
+    assert _train(synthetic_dataset, out, [*tiny_onet_flags, "--model.c-dim", "32"], "--resume") == 1
+    assert "cannot change model.c_dim" in capsys.readouterr().err
 
 
 def test_reconstruct_single_instance_and_split(trained: Path, synthetic_dataset: Path,
@@ -85,7 +85,7 @@ def test_reconstruct_single_instance_and_split(trained: Path, synthetic_dataset:
     b = read_bundle(tmp_path / "split" / "sphere" / "000001")
     assert b.doc["reconstruction"]["extraction"] == "dense"
     assert b.doc["reconstruction"]["n_evaluated"] == (8 * 2 + 1) ** 3  # the full fine lattice
-    assert b.config["method"]["threshold"] == 0.3 and b.metrics == {}
+    assert b.config["method"]["extraction"]["threshold"] == 0.3 and b.metrics == {}
 
 
 def test_eval_writes_markdown_and_json(trained: Path, synthetic_dataset: Path, tmp_path: Path,
@@ -118,7 +118,7 @@ def test_eval_writes_markdown_and_json(trained: Path, synthetic_dataset: Path, t
 
 def test_eval_summary_keeps_empty_meshes_apart() -> None:
     """One empty mesh must not move the mean: it is counted, and only the penalised mean has it."""
-    from core.cli import metrics_markdown, summarise
+    from core.evaluate import metrics_markdown, summarise
 
     per = {"a/0": {"iou": 0.8, "chamfer_l1": 0.06, "empty_mesh": False},
            "a/1": {"iou": 0.6, "chamfer_l1": 0.07, "empty_mesh": False},
@@ -220,7 +220,7 @@ def test_checkpoint_of_another_method_or_version(trained: Path, synthetic_datase
 def test_bad_options(trained: Path, tmp_path: Path, capsys) -> None:
     assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--instance", "box/000002",
                  "--out", str(tmp_path / "r"), "-o", "nonsense=1"]) == 1
-    assert "'nonsense': method 'onet' knows" in _error_line(capsys)
+    assert "'nonsense' is unknown: method 'onet' knows" in _error_line(capsys)
     assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--instance", "box/000002",
                  "--out", str(tmp_path / "r"), "-o", "threshold=high"]) == 1
     assert "not a valid float" in _error_line(capsys)

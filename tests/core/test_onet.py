@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from core.extract import extract_mesh
-from core.methods.onet import ONet, ONetConfig
+from core.methods.onet import ONet, ONetConfig, ONetModelConfig
 from core.metrics import volumetric_iou
 from core.nn import CBatchNorm1d, CResnetBlockConv1d, ResnetBlockFC
 
 torch.set_num_threads(1)  # the machine is shared; these models are small
 
-SMALL = dict(c_dim=32, encoder_hidden=32, decoder_hidden=32)
+SMALL = {"model": ONetModelConfig(c_dim=32, encoder_hidden=32, decoder_hidden=32)}
 RADIUS = 0.35
 
 
@@ -56,12 +56,13 @@ def test_layer_shapes_and_identity_init() -> None:
 
 def test_default_config_is_the_papers() -> None:
     cfg = ONetConfig()
-    assert (cfg.c_dim, cfg.encoder_hidden, cfg.decoder_hidden, cfg.n_blocks) == (512, 512, 256, 5)
-    assert (cfg.lr, cfg.batch_size, cfg.n_points) == (1e-4, 64, 2048)
+    m, d, e = cfg.model, cfg.data, cfg.extraction
+    assert (m.c_dim, m.encoder_hidden, m.decoder_hidden, m.n_blocks) == (512, 512, 256, 5)
+    assert d.n_points == 2048
     # Inputs as in ConvONet's comparison (3,000 noisy points), not the ONet paper's 300.
-    assert (cfg.n_inputs, cfg.input_noise) == (3000, 0.005)
-    assert (cfg.threshold, cfg.resolution0, cfg.upsampling_steps) == (0.2, 32, 2)
-    assert cfg.box_size == pytest.approx(1.1)
+    assert (d.n_inputs, d.input_noise) == (3000, 0.005)
+    assert (e.threshold, e.resolution0, e.upsampling_steps) == (0.2, 32, 2)
+    assert e.box_size == pytest.approx(1.1)
     model = ONet(cfg)
     assert model.encoder.fc_pos.out_features == 1024 and len(model.encoder.blocks) == 5
     assert len(model.decoder.blocks) == 5
@@ -168,7 +169,7 @@ def test_overfits_a_sphere() -> None:
     points = np.random.default_rng(0).uniform(-0.55, 0.55, size=(20_000, 3)).astype(np.float32)
     prob = occupancy(points)
     assert prob.shape == (20_000,) and prob.dtype == np.float32
-    iou = volumetric_iou(prob >= model.config.threshold, np.linalg.norm(points, axis=1) < RADIUS)
+    iou = volumetric_iou(prob >= model.config.extraction.threshold, np.linalg.norm(points, axis=1) < RADIUS)
     print(f"overfit sphere IoU {iou:.3f} after {steps} steps (train-batch IoU {stats['iou']:.3f})")
     assert iou > 0.9
     # The extraction path: a closed mesh of about the sphere's volume.

@@ -30,11 +30,13 @@ def test_onet_is_registered_with_iou_model_selection() -> None:
     assert "onet" in registry.available_methods()
     assert spec.name == "onet" and spec.config_cls is ONetConfig
     assert (spec.val_metric, spec.val_mode) == ("iou", "max")
-    model = spec.build_model(ONetConfig(c_dim=8, encoder_hidden=8, decoder_hidden=8))
+    model = spec.build_model(registry.replace_paths(
+        ONetConfig(), {"model.c_dim": 8, "model.encoder_hidden": 8, "model.decoder_hidden": 8}))
     assert isinstance(model, ONet)
-    # The trainer takes lr and batch size from the method config (the paper's values).
-    assert spec.lr(ONetConfig()) == ONetConfig().lr
-    assert spec.batch_size(ONetConfig(batch_size=7)) == 7
+    # The trainer takes the optimiser from the method's defaults (the paper's values).
+    assert spec.train_defaults == {"optimizer": "adam", "lr": 1e-4, "batch_size": 64}
+    assert (spec.train_inputs, spec.reconstruct_inputs, spec.produces) == (
+        ("points", "pointcloud"), ("pointcloud",), ("mesh",))
 
 
 def test_unknown_method_lists_the_known_ones() -> None:
@@ -94,8 +96,6 @@ from core.registry import MethodSpec, Reconstruction, register_method
 @dataclass
 class FakeConfig:
     gain: float = 1.0
-    lr: float = 0.05
-    batch_size: int = 2
 
 
 class Fake(nn.Module):
@@ -113,6 +113,7 @@ class Fake(nn.Module):
 class FakeSpec(MethodSpec):
     config_cls = FakeConfig
     val_metric = "neg_w"
+    train_defaults = {"lr": 0.05, "batch_size": 2}
 
     def build_model(self, config):
         return Fake(config)
@@ -156,12 +157,18 @@ def test_a_new_module_plugs_into_trainer_and_cli(fake_methods_package: str, synt
     assert "fake-discovered" in registry.available_methods()
     with pytest.raises(RegistryError, match=r"halfdone \(ModuleNotFoundError"):
         get_method("missing")  # a broken module is reported, not fatal
+    # asked for by name, a broken module is reported with its error (not argparse's "invalid choice")
+    assert main(["train", "halfdone", "--dataset", str(synthetic_dataset)]) == 1
+    err = capsys.readouterr().err
+    assert "method 'halfdone': its module fake_methods_pkg.halfdone failed to import: " \
+           "ModuleNotFoundError: No module named 'a_module_that_does_not_exist'" in err
     out = tmp_path / "run"
     rc = main(["train", "fake-discovered", "--dataset", str(synthetic_dataset), "--out", str(out),
                "--iterations", "6", "--gain", "2.5", "--no-progress-bar"])
     assert rc == 0, capsys.readouterr().err
     doc = load_checkpoint(out / LAST, method="fake-discovered")
-    assert doc["method_config"] == {"gain": 2.5, "lr": 0.05, "batch_size": 2}
+    assert doc["method_config"] == {"gain": 2.5}
+    assert (doc["train_config"]["lr"], doc["train_config"]["batch_size"]) == (0.05, 2)
     assert doc["iteration"] == 6
     rc = main(["reconstruct", "--checkpoint", str(out / LAST), "--instance", "box/000002",
                "--out", str(tmp_path / "bundle"), "--no-metrics"])
@@ -179,7 +186,7 @@ def test_import_core_stays_cheap() -> None:
 
 
 def test_help_of_every_command() -> None:
-    for argv, needle in ((["--help"], "reconstruct"), (["train", "onet", "--help"], "--c-dim"),
+    for argv, needle in ((["--help"], "reconstruct"), (["train", "onet", "--help"], "--model.c-dim"),
                          (["reconstruct", "--help"], "--instance"), (["eval", "--help"], "F-score"),
                          (["export", "--help"], "--max-faces"), (["train", "--help"], "onet")):
         proc = subprocess.run([sys.executable, "-m", "core", *argv], cwd=ROOT, capture_output=True,

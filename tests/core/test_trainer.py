@@ -9,6 +9,7 @@ import sys
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 import torch
@@ -17,7 +18,7 @@ from torch import nn
 from core import checkpoint as ck
 from core.data import OccupancyDataset
 from core.methods.onet import ONetConfig
-from core.registry import MethodSpec, register_method
+from core.registry import MethodSpec, register_method, replace_paths
 from core.trainer import KILL_ENV, TrainConfig, Trainer, TrainingError, load_trained
 from datagen import dataset as ds
 
@@ -26,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _train(dataset: ds.Dataset, out: Path, config, iterations: int, **kw) -> Trainer:
     base = {"validate_every": 4, "checkpoint_every": 4, "log_every": 2, "val_points": 500,
-            "progress_bar": False}
+            "progress_bar": False, "lr": 1e-3, "batch_size": 2}
     base.update(kw)
     trainer = Trainer("onet", dataset, TrainConfig(iterations=iterations, out=str(out), **base), config)
     trainer.fit()
@@ -87,7 +88,7 @@ def test_sigkill_after_checkpoint_then_resume_matches(synthetic_dataset: Path, t
     assert (tmp_path / "killed" / "notes.txt").read_bytes() == b"mine\n"
     # The uninterrupted run, in this process (one thread, as the subprocesses).
     d = ds.Dataset(synthetic_dataset)
-    _train(d, tmp_path / "straight", ONetConfig(**synth.TINY_ONET), 8, log_every=1, threads=1)
+    _train(d, tmp_path / "straight", replace_paths(ONetConfig(), synth.TINY_ONET), 8, log_every=1, threads=1)
     a = ck.load_checkpoint(tmp_path / "straight" / ck.LAST)
     b = ck.load_checkpoint(tmp_path / "killed" / ck.LAST)
     assert a["iteration"] == b["iteration"] == 8
@@ -103,7 +104,7 @@ def test_checkpoint_holds_plain_data_and_loads_weights_only(synthetic_dataset: P
     doc = torch.load(tmp_path / "run" / ck.LAST, weights_only=True)  # raises on foreign objects
     assert doc["format"] == ck.CHECKPOINT_FORMAT and doc["format_version"] == ck.CHECKPOINT_VERSION
     assert doc["method"] == "onet" and doc["iteration"] == 4 and doc["kind"] == "last"
-    assert doc["method_config"]["c_dim"] == tiny_onet_config.c_dim
+    assert doc["method_config"]["model"]["c_dim"] == tiny_onet_config.model.c_dim
     assert doc["train_config"]["iterations"] == 4 and doc["train_config"]["seed"] == 0
     assert doc["sampler"] == {"kind": "stream", "iteration": 4, "batch_size": 2, "seed": 0}
     assert set(doc["rng"]) == {"torch", "cuda", "numpy", "python"}
@@ -168,7 +169,7 @@ def test_log_curve_and_learning(synthetic_dataset: Path, tmp_path: Path, tiny_on
     assert [r["iteration"] for r in log] == list(range(5, 41, 5))
     for r in log:
         assert {"iteration", "loss", "lr", "time"} <= set(r)
-        assert r["lr"] == pytest.approx(tiny_onet_config.lr)
+        assert r["lr"] == pytest.approx(1e-3)
     assert [r["iteration"] for r in log if "val_iou" in r] == [20, 40]
     assert log[-1]["loss"] < 0.8 * log[0]["loss"], "training does not reduce the loss"
     times = [r["time"] for r in log]
@@ -176,7 +177,7 @@ def test_log_curve_and_learning(synthetic_dataset: Path, tmp_path: Path, tiny_on
     png = (tmp_path / "run" / "training_curve.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["method"] == "onet" and config["method_config"]["c_dim"] == tiny_onet_config.c_dim
+    assert config["method"] == "onet" and config["method_config"]["model"]["c_dim"] == tiny_onet_config.model.c_dim
     assert trainer.best["value"] == max(r["val_iou"] for r in log if "val_iou" in r)
 
 
@@ -201,8 +202,6 @@ def test_busy_out_dir_and_changed_settings_on_resume(synthetic_dataset: Path, tm
 @dataclass
 class ScriptedConfig:
     peak: int = 6  # the iteration at which validation peaks
-    lr: float = 0.1
-    batch_size: int = 2
 
 
 class Scripted(nn.Module):
@@ -224,6 +223,7 @@ class ScriptedSpec(MethodSpec):
     config_cls = ScriptedConfig
     val_metric = "score"
     val_mode = "max"
+    train_defaults: ClassVar[dict] = {"optimizer": "sgd", "lr": 0.1, "batch_size": 2}
 
     def build_model(self, config):
         return Scripted(config)
@@ -247,7 +247,9 @@ def test_model_selection_keeps_the_best_validation(synthetic_dataset: Path, tmp_
     assert best["iteration"] == 6 and int(best["model"]["steps"]) == 6
     last = ck.load_checkpoint(tmp_path / ck.LAST)
     assert last["iteration"] == 10 and last["best"]["iteration"] == 6
-    assert t.train_config.lr == 0.1 and t.train_config.batch_size == 2  # from the method config
+    # the optimiser settings come from the method's train_defaults, resolved into the train config
+    assert (t.train_config.optimizer, t.train_config.lr, t.train_config.batch_size) == ("sgd", 0.1, 2)
+    assert isinstance(t.optimizer, torch.optim.SGD) and last["train_config"]["lr"] == 0.1
 
 
 def test_non_finite_loss_stops_training(synthetic_dataset: Path, tmp_path: Path) -> None:

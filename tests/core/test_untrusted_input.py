@@ -42,9 +42,9 @@ def checkpoint(synthetic_dataset: Path, tmp_path_factory: pytest.TempPathFactory
     from core.methods.onet import ONetConfig  # noqa: F401
 
     out = tmp_path_factory.mktemp("untrusted") / "run"
-    flags = ["--c-dim", "16", "--encoder-hidden", "16", "--decoder-hidden", "16", "--n-points", "256",
-             "--n-inputs", "128", "--batch-size", "2", "--lr", "1e-3", "--resolution0", "8",
-             "--upsampling-steps", "1"]
+    flags = ["--model.c-dim", "16", "--model.encoder-hidden", "16", "--model.decoder-hidden", "16",
+             "--data.n-points", "256", "--data.n-inputs", "128", "--batch-size", "2", "--lr", "1e-3",
+             "--extraction.resolution0", "8", "--extraction.upsampling-steps", "1"]
     assert main(["train", "onet", "--dataset", str(synthetic_dataset), "--out", str(out),
                  "--iterations", "2", "--validate-every", "0", "--val-points", "500",
                  "--no-progress-bar", *flags]) == 0
@@ -322,7 +322,7 @@ def test_preview_view_out_of_range_fails_before_work(checkpoint: Path, synthetic
     ("--lr", "-1e-3", "must be > 0"),
     ("--iterations", "-5", "must be >= 1"),
     ("--batch-size", "0", "must be >= 1"),
-    ("--threshold", "1.5", "must be < 1"),
+    ("--extraction.threshold", "1.5", "must be < 1"),
     ("--val-points", "inf", "is not a valid int"),
 ])
 def test_bad_training_numbers_are_refused_at_parse_time(flag: str, value: str, message: str,
