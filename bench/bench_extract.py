@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.extract import extract_mesh
-from core.methods.onet import ONet, ONetConfig
+from core.methods.onet import ONet, ONetConfig, ONetModelConfig
 
 
 def torus_occupancy(p: np.ndarray) -> np.ndarray:
@@ -42,7 +42,7 @@ def trained_onet(config: ONetConfig, steps: int, device: torch.device) -> Callab
     gen = torch.Generator().manual_seed(0)
 
     def sphere_inputs(batch: int) -> torch.Tensor:
-        dirs = torch.randn(batch, config.n_inputs, 3, generator=gen)
+        dirs = torch.randn(batch, config.data.n_inputs, 3, generator=gen)
         return (0.35 * dirs / dirs.norm(dim=-1, keepdim=True)).to(device)
 
     for _ in range(steps):
@@ -111,10 +111,10 @@ def main() -> None:
           f"threshold {args.threshold}, device {device}, torch threads {args.threads}")
     bench("torus", torus_occupancy, args)
     config = ONetConfig() if args.paper_onet else ONetConfig(
-        c_dim=128, encoder_hidden=128, decoder_hidden=128)
-    config.eval_batch = args.batch
-    print(f"ONet c_dim {config.c_dim}, encoder hidden {config.encoder_hidden}, "
-          f"decoder hidden {config.decoder_hidden}")
+        model=ONetModelConfig(c_dim=128, encoder_hidden=128, decoder_hidden=128))
+    config.extraction.eval_batch = args.batch
+    m = config.model
+    print(f"ONet c_dim {m.c_dim}, encoder hidden {m.encoder_hidden}, decoder hidden {m.decoder_hidden}")
     bench("onet", trained_onet(config, args.train_steps, device), args)
 
 

@@ -7,7 +7,9 @@
 #   5. reconstruct the test split into bundles          (python -m core reconstruct)
 #   6. evaluate them                                    (python -m core eval)
 #   7. import the bundles and their cameras into Blender, save a .blend and render it (the add-on)
-# Same seed, same result: a fixed iteration count (not a time budget) keeps the run reproducible.
+# Same seed, same result: a fixed iteration count (not a time budget), two torch threads, and the
+# AVX2 code paths of ATen, MKL and oneDNN whatever the CPU offers (their AVX-512 kernels round
+# differently, so an AVX-512 machine and an AVX2 one would otherwise train different models).
 # Rerunning resumes: finished renders are kept, training continues from its checkpoint.
 # Everything lands in out/demo (override with NS_DEMO_OUT); the pictures are listed at the end.
 set -euo pipefail
@@ -15,6 +17,8 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 NS_SKIP_BPY5=1 bash scripts/setup.sh
 py=.venv/bin/python
+export OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
+export ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=AVX2 ONEDNN_MAX_CPU_ISA=AVX2
 out="${NS_DEMO_OUT:-out/demo}"
 iterations="${NS_DEMO_ITERATIONS:-200}"
 mkdir -p "$out"
@@ -31,19 +35,18 @@ step "3/6 train ONet for $iterations iterations (about 3 minutes)"
 resume=()
 [ -f "$out/onet/checkpoint.pt" ] && resume=(--resume)
 $py -m core train onet --dataset "$out/dataset" --out "$out/onet" "${resume[@]}" \
-  --iterations "$iterations" --validate-every 50 --checkpoint-every 50 \
+  --iterations "$iterations" --validate-every 50 --checkpoint-every 50 --threads 2 \
   --val-points 20000 \
-  --batch-size 16 --lr 1e-3 --c-dim 128 --encoder-hidden 128 --decoder-hidden 128 --n-points 1024
+  --batch-size 16 --lr 1e-3 --model.c-dim 128 --model.encoder-hidden 128 --model.decoder-hidden 128 --data.n-points 1024
 # (a CPU-sized ONet: the paper's c_dim 512 / hidden 512 runs at ~0.3 it/s on 2 cores; see BENCHMARKS.md)
 
 step "4/6 reconstruct the test split"
-rm -rf "$out/bundles"
 $py -m core reconstruct --checkpoint "$out/onet/model_best.pt" --dataset "$out/dataset" --split test \
-  --out "$out/bundles"
+  --out "$out/bundles" --threads 2
 
 step "5/6 evaluate"
 $py -m core eval --checkpoint "$out/onet/model_best.pt" --dataset "$out/dataset" --split test \
-  --out "$out/eval"
+  --out "$out/eval" --threads 2
 
 step "6/6 import into Blender: scene.blend and scene.png"
 mapfile -t bundles < <(find "$out/bundles" -name bundle.json -printf '%h\n' | sort)
