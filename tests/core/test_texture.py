@@ -237,8 +237,8 @@ for cls, seed, texture, settings, out in json.loads(sys.argv[1]):
 def real_instances(tmp_path_factory) -> list[Instance]:
     """Small real instances rendered by datagen with Cycles, in a subprocess (bpy stays out of
     this torch process)."""
-    if importlib.util.find_spec("bpy") is None:
-        pytest.skip("bpy is not installed in this interpreter")
+    # Pinned against real Cycles renders: this must run, so a venv without bpy fails here.
+    assert importlib.util.find_spec("bpy") is not None, "bpy is not installed in the torch-side venv"
     root = tmp_path_factory.mktemp("real")
     jobs = [(c, seed, tex, REAL_SETTINGS, str(root / c / f"{c}_{seed}")) for c, seed, tex in REAL]
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
