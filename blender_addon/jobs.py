@@ -1,16 +1,18 @@
 """Background jobs: child processes (and in-process step jobs) with progress, cancel and a log.
 
-This module imports the standard library only (no bpy), so it is testable anywhere and the same
-code drives jobs from the UI timer, a modal loop or a headless script.
+This module imports the standard library and ``datagen.progress`` (itself stdlib-only) and no
+bpy, so it is testable anywhere and the same code drives jobs from the UI timer, a modal loop or a
+headless script.
 
-Progress protocol (documented in ``docs/ADDON.md``): a child reports progress by printing lines
+Progress protocol (:mod:`datagen.progress`, the one implementation that datagen, core and this
+module share; documented in ``docs/ADDON.md``): a child reports progress by printing lines
 
     NS_PROGRESS <done> <total> <message...>
     NS_ERROR <message...>
 
 on stdout or stderr (flushed). ``total`` may be ``0`` or ``?`` when unknown. Everything else goes
-to the log unchanged. Until the datagen/core CLIs speak the protocol, tqdm bars
-(``desc:  45%|####      | 9/20 [00:01<00:02, 8.1it/s]``) are parsed too.
+to the log unchanged. tqdm bars (``desc:  45%|####      | 9/20 [00:01<00:02, 8.1it/s]``) and the
+CLIs' one-line ``error: ...`` lines are understood too; an ``NS_ERROR`` line wins over those.
 
 Why a log file instead of a pipe: a pipe must be drained or the child blocks once it is full, which
 needs a reader thread per job; a file never blocks the child, survives Blender, and reading it
@@ -32,96 +34,28 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-PROGRESS_TAG = "NS_PROGRESS"
-ERROR_TAG = "NS_ERROR"
-
-#: Environment variable set in every child: tells our CLIs to print protocol lines.
-PROTOCOL_ENV = "NS_PROGRESS_PROTOCOL"
-PROTOCOL_VERSION = "1"
+# The protocol; ERROR_TAG, PROGRESS_TAG and progress_line are here for callers of this module.
+from ..datagen.progress import (
+    ERROR_TAG,  # noqa: F401
+    PROGRESS_TAG,  # noqa: F401
+    PROTOCOL_ENV,
+    PROTOCOL_VERSION,
+    Progress,
+    error_line,
+    parse_error,
+    parse_error_tag,
+    parse_progress,
+    progress_line,  # noqa: F401
+)
 
 RUNNING, FINISHED, FAILED, CANCELLED = "RUNNING", "FINISHED", "FAILED", "CANCELLED"
 DONE_STATES = (FINISHED, FAILED, CANCELLED)
 
 
 @dataclass(frozen=True)
-class Progress:
-    """``done`` of ``total`` units (total None when unknown) and what is being done."""
-
-    done: float
-    total: float | None
-    message: str = ""
-
-    @property
-    def fraction(self) -> float | None:
-        if not self.total:
-            return None
-        return max(0.0, min(1.0, self.done / self.total))
-
-
-@dataclass(frozen=True)
 class Waiting(Progress):
     """Yielded by a step generator that did no work this step (it is waiting on a child process),
     so :meth:`StepJob.wait` sleeps instead of spinning."""
-
-
-def progress_line(done: float, total: float | None, message: str = "") -> str:
-    """The protocol line a child prints (one line, no newline in ``message``)."""
-    t = "?" if total is None else f"{total:g}"
-    msg = " ".join(message.split())
-    return f"{PROGRESS_TAG} {done:g} {t} {msg}".rstrip()
-
-
-_NS_RE = re.compile(
-    rf"{PROGRESS_TAG}\s+(?P<done>[-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)\s+"
-    r"(?P<total>\?|[-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)(?:\s+(?P<msg>.*))?$"
-)
-# tqdm's default bar: "[desc: ]NN%|bar| n/total [elapsed<remaining, rate]". n and total may carry
-# unit-scale suffixes (k, M, G) with unit_scale=True.
-_TQDM_RE = re.compile(
-    r"(?:(?P<desc>[^|\r\n]*?):\s*)?(?P<pct>\d{1,3})%\|[^|]*\|\s*"
-    r"(?P<n>\d+(?:\.\d+)?[kMGT]?)/(?P<total>\d+(?:\.\d+)?[kMGT]?)"
-)
-_SCALE = {"": 1.0, "k": 1e3, "M": 1e6, "G": 1e9, "T": 1e12}
-
-
-def _number(s: str) -> float:
-    if s and s[-1] in _SCALE:
-        return float(s[:-1]) * _SCALE[s[-1]]
-    return float(s)
-
-
-def parse_progress(line: str) -> Progress | None:
-    """A :class:`Progress` from one output line, or None when the line reports no progress.
-
-    Accepts protocol lines anywhere in the line (a logger may prefix them) and tqdm bars.
-    """
-    i = line.find(PROGRESS_TAG)
-    if i >= 0:
-        m = _NS_RE.match(line[i:].strip())
-        if m:
-            total = None if m["total"] == "?" else float(m["total"])
-            return Progress(float(m["done"]), total if total and total > 0 else None, (m["msg"] or "").strip())
-        return None
-    m = _TQDM_RE.search(line)
-    if m:
-        total = _number(m["total"])
-        return Progress(_number(m["n"]), total if total > 0 else None, (m["desc"] or "").strip())
-    return None
-
-
-_CLI_ERROR_RE = re.compile(r"^(?:[\w.\- ]+: )?error: (?P<msg>.+)$")
-
-
-def parse_error(line: str) -> str | None:
-    """The error a line reports, or None: ``NS_ERROR <message>``, or the one-line errors of our
-    CLIs and argparse (``error: <file>: <problem>``, ``prog: error: <message>``)."""
-    i = line.find(ERROR_TAG)
-    if i >= 0:
-        rest = line[i + len(ERROR_TAG) :]
-        if not rest or rest[0].isspace():
-            return rest.strip() or "error"
-    m = _CLI_ERROR_RE.match(line.strip())
-    return m["msg"].strip() if m else None
 
 
 class LogFollower:
@@ -264,6 +198,7 @@ class ProcessJob(Job):
         self.cmd = [str(c) for c in cmd]
         self.grace = grace
         self.returncode: int | None = None
+        self._tagged_error = False  # an NS_ERROR line was seen
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "w", encoding="utf-8") as log:
             # The command first, so a failed job's log says exactly what ran.
@@ -295,9 +230,13 @@ class ProcessJob(Job):
             if p is not None:
                 self.progress = p
                 continue
-            err = parse_error(line)
-            if err is not None:
-                self.error = err
+            tagged = parse_error_tag(line)
+            if tagged is not None:  # the child's own word on its error: kept over heuristics
+                self.error, self._tagged_error = tagged, True
+            elif not self._tagged_error:
+                err = parse_error(line)
+                if err is not None:
+                    self.error = err
             self.tail.append(line)
 
     def _poll(self) -> None:
@@ -397,7 +336,7 @@ class StepJob(Job):
     def _finish(self, state: str, error: str | None = None) -> None:
         super()._finish(state, error)
         if error:
-            self._log(f"{ERROR_TAG} {error}")
+            self._log(error_line(error))
 
 
 def follow(job: ProcessJob, message: str = "") -> Iterator[Progress]:

@@ -28,7 +28,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-PROGRESS_PREFIX = "NS_PROGRESS"
+from datagen.progress import PROGRESS_TAG as PROGRESS_PREFIX
+from datagen.progress import error_line, progress_line, protocol_requested
 
 
 class CLIError(ValueError):
@@ -36,13 +37,13 @@ class CLIError(ValueError):
 
 
 def progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
-    """A callback printing ``NS_PROGRESS <done> <total> <message>`` lines to stderr."""
+    """A callback printing the add-on's ``NS_PROGRESS <done> <total> <message>`` lines to stderr
+    (:func:`datagen.progress.progress_line`, the one implementation of the protocol)."""
     if not enabled:
         return None
 
     def emit(done: int, total: int, message: str) -> None:
-        message = " ".join(str(message).split())  # one line, whatever the message holds
-        print(f"{PROGRESS_PREFIX} {done} {total} {message}", file=sys.stderr, flush=True)
+        print(progress_line(done, total, message), file=sys.stderr, flush=True)
 
     return emit
 
@@ -491,6 +492,14 @@ def cmd_export(args: argparse.Namespace) -> int:
 COMMANDS = {"train": cmd_train, "reconstruct": cmd_reconstruct, "eval": cmd_eval, "export": cmd_export}
 
 
+def _fail(e: BaseException, argv: Sequence[str]) -> int:
+    """One ``error: <file>: <problem>`` line (and the protocol's ``NS_ERROR`` line for the add-on)."""
+    print(f"error: {e}", file=sys.stderr)
+    if "--progress-lines" in argv or protocol_requested():
+        print(error_line(str(e)), file=sys.stderr, flush=True)
+    return 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 ok, 1 bad input or failed job, 2 usage)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -517,14 +526,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as e:  # argparse: --help (0) or a usage error (2), already printed
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     except errors as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        return _fail(e, argv)
     except Exception as e:
         from core.trainer import TrainingError
 
         if isinstance(e, TrainingError):
-            print(f"error: {e}", file=sys.stderr)
-            return 1
+            return _fail(e, argv)
         raise
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

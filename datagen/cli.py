@@ -6,28 +6,27 @@ datagen/blender/entry.py -- render OUT ...`` (see :mod:`datagen.blender.entry`).
 
 Exit codes: 0 success; 1 a data error (a malformed dataset, a refused resume, failed instances);
 2 bad arguments; 130 / 143 interrupted by SIGINT / SIGTERM. Expected errors are one line on
-stderr, ``error: <file or argument>: <what is wrong>``, never a traceback.
+stderr, ``error: <file or argument>: <what is wrong>``, never a traceback. When the Blender
+add-on's protocol is on (``NS_PROGRESS_PROTOCOL`` set, or ``render --progress-lines``), that line
+is followed by ``NS_ERROR <the same message>`` (:mod:`datagen.progress`), which the add-on shows.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
+from .coordinator import RunOptions, render_dataset
 from .dataset import DatasetError
-from .pipeline import (
-    PipelineError,
-    RunOptions,
-    inside_blender,
-    parse_shard,
-    plan,
-    render_dataset,
-    shard,
-)
+from .errors import PipelineError
+from .planning import parse_shard, plan, shard
+from .progress import error_line, protocol_requested
 from .settings import CAMERA_SAMPLERS, TEXTURES, JobSpec, RenderSettings
+from .workers import inside_blender
 
 EXPORT_FORMATS = ("nerf", "srn", "onet", "idr")
 DEFAULT_RESTART_EVERY = 50
@@ -97,20 +96,29 @@ def _known_classes() -> list[str]:
 
 
 class _Parser(argparse.ArgumentParser):
-    """Usage errors as one line plus a pointer to --help (the render usage alone is 16 lines)."""
+    """Usage errors as one line plus a pointer to --help (the render usage alone is 16 lines);
+    with ``protocol``, then an ``NS_ERROR`` line for the Blender add-on."""
+
+    def __init__(self, *args: Any, protocol: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.protocol = protocol
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n(see '{self.prog} --help')\n")
+        text = f"{self.prog}: error: {message}\n(see '{self.prog} --help')\n"
+        self.exit(2, text + (error_line(message) + "\n" if self.protocol else ""))
 
 
-def build_parser(prog: str = "python -m datagen") -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m datagen", *, protocol: bool = False) -> argparse.ArgumentParser:
+    """The argument parser; ``protocol``: usage errors also print an ``NS_ERROR`` line."""
     d, s = _DEFAULT_JOB, _DEFAULT_SETTINGS
     parser = _Parser(
         prog=prog,
         description="Procedural objects and rooms rendered by Blender into posed multi-view "
         "datasets with exact ground truth (see docs/DATAGEN.md).",
+        protocol=protocol,
     )
-    sub = parser.add_subparsers(dest="command", metavar="{render,export,preview}", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="{render,export,preview}",
+                                parser_class=functools.partial(_Parser, protocol=protocol))
     sub.required = True
 
     r = sub.add_parser(
@@ -182,6 +190,10 @@ def build_parser(prog: str = "python -m datagen") -> argparse.ArgumentParser:
     g.add_argument("--worker-python", default=None, metavar="PYTHON",
                    help="interpreter with the bpy module for the workers (default: this one)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar or per-instance lines")
+    g.add_argument("--progress-lines", action="store_true",
+                   help="print 'NS_PROGRESS <done> <total> <message>' lines instead of a bar, and "
+                   "'NS_ERROR <message>' after an error (the Blender add-on's protocol; also on "
+                   "when NS_PROGRESS_PROTOCOL is set)")
     g.add_argument("--dry-run", action="store_true",
                    help="print the instances (id and seed) this run would render, and exit")
 
@@ -275,7 +287,14 @@ def _job_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
                    settings=settings)
 
 
-def _cmd_render(args: argparse.Namespace, in_process: bool | None) -> int:
+def _print_error(message: str, protocol: bool) -> None:
+    """An expected error: one line for people, and the protocol's NS_ERROR line when it is on."""
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    if protocol:
+        print(error_line(message), file=sys.stderr, flush=True)
+
+
+def _cmd_render(args: argparse.Namespace, in_process: bool | None, protocol: bool) -> int:
     job = _job_from_args(args.parser, args)
     if args.dry_run:
         instances = plan(job)
@@ -288,7 +307,7 @@ def _cmd_render(args: argparse.Namespace, in_process: bool | None) -> int:
         workers=args.workers,
         shard=args.shard,
         restart_every=args.restart_every,
-        progress="none" if args.no_progress else "auto",
+        progress="none" if args.no_progress else ("protocol" if args.progress_lines else "auto"),
         # Inside Blender the workers would be further Blenders; one worker is this process.
         in_process=(inside_blender() if in_process is None else in_process) and args.workers == 1,
         worker_python=args.worker_python,
@@ -301,8 +320,8 @@ def _cmd_render(args: argparse.Namespace, in_process: bool | None) -> int:
         return 128 + int(summary.interrupted)
     if summary.failed:
         first = next(iter(summary.failed.items()))
-        print(f"error: {len(summary.failed)} instance(s) failed (first: {first[0]}: {first[1]}); "
-              f"details in {args.out / 'manifest.json'}; rerun to retry them", file=sys.stderr)
+        _print_error(f"{len(summary.failed)} instance(s) failed (first: {first[0]}: {first[1]}); "
+                     f"details in {args.out / 'manifest.json'}; rerun to retry them", protocol)
         return 1
     return 0
 
@@ -360,26 +379,32 @@ def main(argv: list[str] | None = None, *, in_process: bool | None = None, prog:
     ``in_process``: with one worker, render in this process instead of a worker subprocess. None
     (the default) decides by where we run: in-process inside a Blender executable, whose bundled
     interpreter has bpy built in while no other interpreter may have it; subprocesses otherwise.
+
+    Expected errors print ``error: <message>`` on stderr and, when the add-on's protocol is on
+    (``NS_PROGRESS_PROTOCOL`` set, or ``--progress-lines`` among the arguments), an ``NS_ERROR``
+    line with the same message.
     """
-    parser = build_parser(prog or "python -m datagen")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    protocol = protocol_requested() or "--progress-lines" in argv
+    parser = build_parser(prog or "python -m datagen", protocol=protocol)
     try:
         args = parser.parse_args(argv)
         if args.command == "render":
-            return _cmd_render(args, in_process)
+            return _cmd_render(args, in_process, protocol)
         if args.command == "export":
             return _cmd_export(args)
         return _cmd_preview(args)
     except SystemExit as e:  # argparse: --help (0) or a usage error (2)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     except _CLIError as e:
-        print(f"error: {e}", file=sys.stderr)
+        _print_error(str(e), protocol)
         return e.code
     except (DatasetError, PipelineError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        _print_error(str(e), protocol)
         return 1
     except OSError as e:  # a folder that cannot be created, a full disk, a permission
         where = f"{e.filename}: " if e.filename else ""
-        print(f"error: {where}{e.strerror or e}", file=sys.stderr)
+        _print_error(f"{where}{e.strerror or e}", protocol)
         return 1
     except KeyboardInterrupt:  # outside a render (which handles it itself)
         print("interrupted", file=sys.stderr)

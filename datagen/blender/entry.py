@@ -14,7 +14,8 @@ Python that has it:
 
 The exit status is the command's (0, 1 data error, 2 bad arguments, 130 interrupted), passed to
 Blender through ``sys.exit``; ``--python-exit-code 1`` additionally turns an unexpected exception
-into status 1 instead of Blender's default 0.
+into status 1 instead of Blender's default 0. Errors are reported as by ``python -m datagen``,
+with the ``NS_ERROR`` line of the add-on's protocol when it is on (:mod:`datagen.progress`).
 
 The script also runs with any Python that has the ``bpy`` module (``python entry.py -- render
 ...``), which is how the tests drive its argument handling.
@@ -57,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
         return _datagen_module("blender.worker").main(args[1:])
     if not args:
         print(f"usage: {PROG} {{render,export,preview}} ...  (arguments go after '--')", file=sys.stderr)
+        progress = _datagen_module("progress")
+        if progress.protocol_requested():  # the Blender add-on's job shows this
+            print(progress.error_line("no datagen command: its arguments go after '--'"), file=sys.stderr)
         return 2
     return _datagen_module("cli").main(args, in_process=True, prog=PROG)
 

@@ -1,10 +1,10 @@
 """A rendering worker: ``python -m datagen.blender.worker`` (one Blender per process).
 
-The coordinator (:mod:`datagen.pipeline`) starts W of these and replaces each after a number of
+The coordinator (:mod:`datagen.workers`) starts W of these and replaces each after a number of
 instances, because bpy is one Blender per process and leaks memory across many scenes.
 
-Protocol (one JSON object per line, every reply line prefixed with
-:data:`datagen.pipeline.PROTOCOL_PREFIX`):
+Protocol (:mod:`datagen.worker_protocol`: one JSON object per line, every reply line prefixed with
+:data:`~datagen.worker_protocol.PROTOCOL_PREFIX`):
 
 - the worker first sends ``{"type": "hello", "pid", "blender_version", "versions"}``;
 - each line on stdin is a job ``{"type": "job", "id", "class", "index", "seed", "out", "settings"}``;
@@ -27,7 +27,9 @@ stderr, so everything Blender itself prints (render logs, warnings) lands on std
 interleaving with the protocol.
 
 ``run_job`` is also what the in-process path (inside Blender, see ``entry.py``) calls directly.
-Nothing here imports bpy at module import time; the renderer does, when it is first needed.
+Nothing here imports bpy at module import time; the renderer does, when it is first needed. Nor
+does it import the coordinator: what both sides share is in :mod:`datagen.worker_protocol` and
+:mod:`datagen.manifest`.
 """
 
 from __future__ import annotations
@@ -45,19 +47,11 @@ from pathlib import Path
 from typing import IO, Any
 
 from ..dataset import atomic_instance_dir, is_instance_dir
-from ..pipeline import PROTOCOL_PREFIX, directory_sha256
+from ..manifest import directory_sha256
 from ..settings import RenderSettings
+from ..worker_protocol import encode
 
 RenderFn = Callable[..., dict[str, Any]]
-
-
-def _json_default(obj: Any) -> Any:
-    # numpy scalars and arrays in a record (the renderer's timings, counts) serialise as numbers.
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
 def load_render_fn() -> RenderFn:
@@ -117,7 +111,7 @@ def run_job(
             record = dict(fn(job["class"], int(job["seed"]), settings, tmp, **kwargs))
             # The manifest hashes every file (images too), keyed like the renderer's own block:
             # a full integrity check, and exactly what the coordinator recomputes when it
-            # rebuilds a record from a directory (datagen.pipeline.record_from_directory).
+            # rebuilds a record from a directory (datagen.manifest.record_from_directory).
             record["sha256"] = {**record.get("sha256", {}), **directory_sha256(tmp)}
         reply = {"type": "result", "id": job["id"], "record": record}
     except Exception as e:
@@ -181,7 +175,7 @@ def _on_sigterm(signum: int, frame: Any) -> None:
 
 
 def send(stream: IO[str], msg: dict[str, Any]) -> None:
-    stream.write(PROTOCOL_PREFIX + json.dumps(msg, default=_json_default) + "\n")
+    stream.write(encode(msg))
     stream.flush()
 
 

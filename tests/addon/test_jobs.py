@@ -1,17 +1,37 @@
 """blender_addon.jobs without Blender: progress parsing, process jobs (finish, fail, cancel of the
-whole process group), step jobs, and the command lines."""
+whole process group), step jobs, the command lines, and a real datagen error reaching a job.
+
+``jobs`` imports the protocol relatively (``from ..datagen.progress import ...``), as every module
+of the extension does, so it is loaded here the way the extension zip loads it: as a module of a
+package that holds both ``blender_addon`` and ``datagen`` (the repository root).
+"""
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 import textwrap
 import time
+import types
 from pathlib import Path
 
 import pytest
 
-from blender_addon import jobs
+ROOT = Path(__file__).resolve().parents[2]
+_TREE = "ns_source_tree"  # the repository root as a package, like bl_ext.<repo>.neural_scenes
+
+
+def _from_tree(module: str) -> types.ModuleType:
+    if _TREE not in sys.modules:
+        pkg = types.ModuleType(_TREE)
+        pkg.__path__ = [str(ROOT)]  # only a search path: the root __init__ (registration) never runs
+        sys.modules[_TREE] = pkg
+    return importlib.import_module(f"{_TREE}.{module}")
+
+
+jobs = _from_tree("blender_addon.jobs")
+progress = _from_tree("datagen.progress")
 
 
 @pytest.mark.parametrize(
@@ -53,6 +73,14 @@ def test_progress_line_round_trips() -> None:
         "argument --classes: unknown class 'x'"
     )
     assert jobs.parse_error("no errors here: all good") is None
+
+
+def test_the_protocol_is_datagens() -> None:
+    # One implementation: the add-on's names are datagen.progress's objects.
+    assert jobs.Progress is progress.Progress and jobs.parse_progress is progress.parse_progress
+    assert jobs.parse_error is progress.parse_error and jobs.progress_line is progress.progress_line
+    assert (jobs.PROGRESS_TAG, jobs.ERROR_TAG, jobs.PROTOCOL_ENV) == ("NS_PROGRESS", "NS_ERROR", "NS_PROGRESS_PROTOCOL")
+    assert issubclass(jobs.Waiting, jobs.Progress)
 
 
 def test_log_follower_splits_carriage_returns_and_keeps_partial_lines(tmp_path: Path) -> None:
@@ -97,6 +125,51 @@ def test_process_job_failure_carries_the_error(tmp_path: Path) -> None:
     assert job.wait(timeout=30) == jobs.FAILED
     assert job.returncode == 3
     assert "exit code 3" in job.message and "/data/x.ckpt: not a checkpoint" in job.message
+
+
+def test_an_ns_error_line_wins_over_later_error_like_output(tmp_path: Path) -> None:
+    cmd = _script(tmp_path, """
+        import sys
+        print("NS_ERROR the real problem", flush=True)
+        print("error: a later, less exact line", file=sys.stderr, flush=True)
+        raise SystemExit(1)
+    """)
+    job = jobs.ProcessJob(cmd, tmp_path / "e.log", env=jobs.child_env())
+    assert job.wait(timeout=30) == jobs.FAILED
+    assert job.message == "failed: exit code 1: the real problem"
+
+
+def _datagen_env() -> dict[str, str]:
+    base = {k: v for k, v in os.environ.items() if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")}
+    return jobs.child_env([ROOT], base=base)  # sets NS_PROGRESS_PROTOCOL, as for every add-on job
+
+
+def test_a_datagen_error_reaches_the_job_through_its_ns_error_line(tmp_path: Path) -> None:
+    """The real ``python -m datagen render`` into a folder that is not a dataset: datagen refuses
+    it, prints NS_ERROR with the reason, and the add-on's job shows exactly that."""
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("not a dataset")
+    cmd = jobs.datagen_render_command([sys.executable, "-m", "datagen"], out=folder, classes=["chair"],
+                                      instances=1, views=2, resolution=32, seed=0, samples=4)
+    log = tmp_path / "render.log"
+    job = jobs.ProcessJob(cmd, log, env=_datagen_env(), cwd=ROOT)
+    assert job.wait(timeout=120) == jobs.FAILED
+    assert job.returncode == 1
+    tagged = [line for line in log.read_text().splitlines() if line.startswith("NS_ERROR ")]
+    assert len(tagged) == 1, log.read_text()
+    reason = progress.parse_error_tag(tagged[0])
+    assert reason.startswith(f"{folder}: not empty and not a datagen dataset") and "notes.txt" in reason
+    assert job.message == f"failed: exit code 1: {reason}"
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]  # nothing written
+
+    # A usage error too (exit status 2): argparse's message, on the NS_ERROR line.
+    bad = jobs.datagen_render_command([sys.executable, "-m", "datagen"], out=tmp_path / "new", classes=["teapot"],
+                                      instances=1, views=2, resolution=32, seed=0)
+    job = jobs.ProcessJob(bad, tmp_path / "usage.log", env=_datagen_env(), cwd=ROOT)
+    assert job.wait(timeout=120) == jobs.FAILED and job.returncode == 2
+    assert "NS_ERROR argument --classes: unknown class 'teapot'" in (tmp_path / "usage.log").read_text()
+    assert job.message.startswith("failed: exit code 2: argument --classes: unknown class 'teapot'")
 
 
 def _alive(pid: int) -> bool:

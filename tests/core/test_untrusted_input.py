@@ -347,3 +347,18 @@ def test_extraction_grid_that_cannot_fit_is_refused(checkpoint: Path, synthetic_
                  "-o", "resolution=-3", "--out", str(tmp_path / "b")]) == 1
     assert "resolution: must be >= 2" in _error(capsys)
     assert not (tmp_path / "b").exists()
+
+
+def test_errors_reach_the_addon_as_ns_error(checkpoint: Path, synthetic_dataset: Path, tmp_path: Path,
+                                            capsys) -> None:
+    """With --progress-lines (the add-on's jobs), the error line is followed by the protocol's
+    NS_ERROR line carrying the same message (datagen.progress, one implementation)."""
+    from datagen.progress import parse_error_tag
+
+    target = tmp_path / "notes.txt"
+    target.write_text("keep me")
+    assert _reconstruct(checkpoint, synthetic_dataset, "--instance", "box/000002", "--out", str(target),
+                        "--progress-lines") == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-2].startswith("error: ") and lines[-1].startswith("NS_ERROR ")
+    assert parse_error_tag(lines[-1]) == lines[-2].removeprefix("error: ")

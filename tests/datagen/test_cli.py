@@ -158,6 +158,56 @@ def test_malformed_dataset_is_named(tmp_path: Path, capsys) -> None:
     assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == ["manifest.json"]
 
 
+def test_errors_end_with_an_ns_error_line_when_the_protocol_is_on(tmp_path: Path, capsys, monkeypatch) -> None:
+    """The Blender add-on sets NS_PROGRESS_PROTOCOL (or passes --progress-lines) and shows the
+    message of the NS_ERROR line when the job fails."""
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("not a dataset")
+    cases = [
+        (["render", str(folder), "--classes", "chair"], 1, f"{folder}: not empty and not a datagen dataset"),
+        (["render", str(tmp_path / "new"), "--views", "0"], 2, "argument --views: must be at least 1, got 0"),
+        (["render", str(tmp_path / "new"), "--classes", "teapot"], 2, "argument --classes: unknown class 'teapot'"),
+        (["explode"], 2, "invalid choice: 'explode'"),
+        (["preview", str(tmp_path / "none")], 1, "dataset directory does not exist"),
+        (["export", str(tmp_path / "none"), "--format", "nerf", str(tmp_path / "x"), "-o", "depth"], 2,
+         "argument --option: expected KEY=VALUE"),
+    ]
+    monkeypatch.setenv("NS_PROGRESS_PROTOCOL", "1")
+    for argv, code, needle in cases:
+        assert cli.main(argv) == code, argv
+        err = capsys.readouterr().err.splitlines()
+        assert err[-1].startswith("NS_ERROR ") and needle in err[-1], (argv, err)
+        human = [line for line in err if "error: " in line]
+        assert len(human) == 1 and human[0].split("error: ", 1)[1] == err[-1][len("NS_ERROR "):], err
+    monkeypatch.delenv("NS_PROGRESS_PROTOCOL")
+    for argv, code, _ in cases:  # off: the one human line only
+        assert cli.main(argv) == code
+        assert "NS_ERROR" not in capsys.readouterr().err
+    # --progress-lines turns it on without the environment variable (also for usage errors).
+    assert cli.main(["render", str(folder), "--classes", "chair", "--progress-lines"]) == 1
+    assert capsys.readouterr().err.splitlines()[-1].startswith(f"NS_ERROR {folder}: not empty")
+    assert cli.main(["render", str(folder), "--views", "0", "--progress-lines"]) == 2
+    assert capsys.readouterr().err.splitlines()[-1].startswith("NS_ERROR argument --views")
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"] and not (tmp_path / "new").exists()
+
+
+def test_progress_lines_option_asks_for_protocol_progress(tmp_path: Path, monkeypatch) -> None:
+    from datagen.coordinator import RunSummary
+
+    seen = []
+
+    def fake_render(out, job, options):
+        seen.append(options.progress)
+        return RunSummary(out=Path(out))
+
+    monkeypatch.setattr(cli, "render_dataset", fake_render)
+    monkeypatch.delenv("NS_PROGRESS_PROTOCOL", raising=False)
+    for extra in (["--progress-lines"], [], ["--no-progress"]):
+        assert cli.main(["render", str(tmp_path / "ds"), *extra]) == 0
+    assert seen == ["protocol", "auto", "none"]
+
+
 def test_bad_arguments_in_a_real_process(tmp_path: Path) -> None:
     r = run(sys.executable, "-m", "datagen", "render", str(tmp_path / "ds"), "--views", "-3")
     assert r.returncode == 2
@@ -174,7 +224,7 @@ def test_help(capsys, command: list[str]) -> None:
         for flag in ("--classes", "--instances", "--rooms", "--views", "--resolution", "--samples",
                      "--denoise", "--sampler", "--distance", "--elevation", "--jitter", "--background",
                      "--texture", "--points", "--surface-points", "--near-surface", "--seed", "--workers",
-                     "--shard", "--restart-every", "--no-progress"):
+                     "--shard", "--restart-every", "--no-progress", "--progress-lines"):
             assert flag in text, flag
 
 

@@ -28,9 +28,10 @@ import pytest
 
 pytest.importorskip("bpy")
 
-from datagen import pipeline
+from datagen import coordinator
 from datagen.blender import render as R
 from datagen.dataset import read_json
+from datagen.scratch import RENDER_SCRATCH_PREFIX, WORKER_TMP_PREFIX, scratch_base
 from datagen.settings import JobSpec, RenderSettings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -63,8 +64,8 @@ def _children(pid: int) -> set[int]:
 
 def _scratch_dirs(pid: int, tmp: Path) -> list[Path]:
     """Render scratch folders of process ``pid`` (in /dev/shm, or under ``tmp`` without one)."""
-    found = list(pipeline.scratch_base().glob(f"{pipeline.RENDER_SCRATCH_PREFIX}{pid}-*"))
-    return found + list(tmp.rglob(f"{pipeline.RENDER_SCRATCH_PREFIX}{pid}-*"))
+    found = list(scratch_base().glob(f"{RENDER_SCRATCH_PREFIX}{pid}-*"))
+    return found + list(tmp.rglob(f"{RENDER_SCRATCH_PREFIX}{pid}-*"))
 
 
 def assert_modes(root: Path, umask: int) -> None:
@@ -79,7 +80,7 @@ def assert_modes(root: Path, umask: int) -> None:
 
 
 def test_render_scratch_is_named_after_its_process_and_swept_when_that_is_gone() -> None:
-    base = pipeline.scratch_base()
+    base = scratch_base()
     ended = subprocess.Popen([sys.executable, "-c", "pass"])
     ended.wait()  # a pid whose process has just ended
     tag = f"test{os.getpid()}"
@@ -113,7 +114,7 @@ def test_render_scratch_goes_at_process_exit(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     scratch = Path(r.stdout.strip().splitlines()[-1])
-    assert scratch.name.startswith(pipeline.RENDER_SCRATCH_PREFIX)
+    assert scratch.name.startswith(RENDER_SCRATCH_PREFIX)
     assert not scratch.exists()
     assert not list(tmp_path.iterdir())  # Blender's own session folder went too
 
@@ -124,8 +125,8 @@ def test_in_process_render_follows_umask_022(tmp_path: Path) -> None:
     job = JobSpec(classes=["mug"], instances=1, seed=0, settings=TINY_SETTINGS)
     old = os.umask(0o022)
     try:
-        summary = pipeline.render_dataset(tmp_path / "ds", job,
-                                          pipeline.RunOptions(in_process=True, progress="none"))
+        summary = coordinator.render_dataset(tmp_path / "ds", job,
+                                             coordinator.RunOptions(in_process=True, progress="none"))
     finally:
         os.umask(old)
     try:
@@ -160,8 +161,8 @@ def test_killed_worker_leaves_no_temporaries_and_files_follow_umask_027(tmp_path
         # The second instance's temporary exists only while the worker renders it.
         if not killed and len(workers) == 1 and list((out / "mug").glob(".tmp-000001-*")):
             (pid,) = workers
-            killed = [*_scratch_dirs(pid, tmp), *tmp.glob(f"{pipeline.WORKER_TMP_PREFIX}{proc.pid}-*")]
-            blender = list(tmp.glob(f"{pipeline.WORKER_TMP_PREFIX}{proc.pid}-*/blender_*"))
+            killed = [*_scratch_dirs(pid, tmp), *tmp.glob(f"{WORKER_TMP_PREFIX}{proc.pid}-*")]
+            blender = list(tmp.glob(f"{WORKER_TMP_PREFIX}{proc.pid}-*/blender_*"))
             os.kill(pid, signal.SIGKILL)
             assert len(killed) == 2 and len(blender) == 1, (killed, blender)  # Blender used its TMPDIR
         time.sleep(0.02)

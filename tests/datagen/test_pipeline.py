@@ -14,14 +14,16 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from datagen import pipeline
+from datagen import coordinator, errors, manifest, planning
 from datagen.dataset import Dataset, read_json
+from datagen.scratch import RENDER_SCRATCH_PREFIX, WORKER_TMP_PREFIX, scratch_base
 from datagen.settings import JobSpec, RenderSettings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -112,49 +114,168 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------
+# Module structure: no import cycle, the worker apart from the coordinator, datagen.pipeline kept
+
+DATAGEN = ROOT / "datagen"
+PIPELINE_MODULES = ["datagen.progress", "datagen.errors", "datagen.planning", "datagen.manifest",
+                    "datagen.scratch", "datagen.worker_protocol", "datagen.workers", "datagen.coordinator",
+                    "datagen.pipeline", "datagen.blender.worker", "datagen.cli"]
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for path in DATAGEN.rglob("*.py"):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out[".".join(parts)] = path
+    return out
+
+
+def _imports(name: str, path: Path, known: set[str], *, import_time: bool) -> set[str]:
+    """The datagen modules that module ``name`` imports: only those imported when it is imported
+    (``import_time``: module and class bodies, not functions or ``if TYPE_CHECKING:``), or all."""
+    import ast
+
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    found: set[str] = set()
+
+    def visit(nodes: list) -> None:
+        for node in nodes:
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = package[: len(package) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+                found.add(target)
+                found.update(f"{target}.{a.name}" for a in node.names if f"{target}.{a.name}" in known)
+                # (importing a module imports its packages first: an edge to one is no cycle)
+            elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)) and import_time:
+                continue
+            elif isinstance(node, ast.If) and import_time and "TYPE_CHECKING" in ast.unparse(node.test):
+                visit(node.orelse)
+                continue
+            if not isinstance(node, ast.ImportFrom):
+                visit(list(ast.iter_child_nodes(node)))
+
+    visit(ast.parse(path.read_text()).body)
+    return {m for m in found if m in known and m != name and not name.startswith(m + ".")}
+
+
+def test_datagen_has_no_import_cycle() -> None:
+    mods = _modules()
+    graph = {m: _imports(m, p, set(mods), import_time=True) for m, p in mods.items()}
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def dfs(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*stack[stack.index(n):], n]))
+            if n not in state:
+                dfs(n)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            dfs(m)
+    # The worker runs in Blender and shares only the message schema and the record hashes with
+    # the coordinator; it never imports the coordinator's side, not even inside a function.
+    worker = _imports("datagen.blender.worker", mods["datagen.blender.worker"], set(mods), import_time=False)
+    assert not worker & {"datagen.pipeline", "datagen.coordinator", "datagen.workers"}, worker
+    assert {"datagen.worker_protocol", "datagen.manifest"} <= worker
+
+
+@pytest.mark.parametrize("module", PIPELINE_MODULES)
+def test_each_module_imports_first_without_bpy(module: str) -> None:
+    code = f"import json, sys; import {module}; print(json.dumps(sorted(sys.modules)))"
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    loaded = set(json.loads(r.stdout))
+    assert "bpy" not in loaded and "torch" not in loaded and "core" not in loaded
+    if module == "datagen.blender.worker":
+        assert not loaded & {"datagen.pipeline", "datagen.coordinator", "datagen.workers"}
+
+
+def test_manifest_and_its_locks_need_no_numpy(tmp_path: Path) -> None:
+    code = textwrap.dedent(f"""
+        import sys
+        from pathlib import Path
+        sys.modules["numpy"] = None  # any import of numpy now fails
+        from datagen import manifest
+        lock = manifest.FileLock(Path({str(tmp_path)!r}) / manifest.RUN_LOCK)
+        assert lock.acquire(shared=True, blocking=False)
+        lock.release()
+        print(manifest.shard_lock_name(1, 2))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [".datagen-shard-1-of-2.lock"]
+
+
+def test_datagen_pipeline_still_has_its_names() -> None:
+    from datagen import pipeline, progress, scratch, worker_protocol, workers
+
+    homes = (coordinator, errors, manifest, planning, scratch, progress, worker_protocol, workers)
+    for name in pipeline.__all__:
+        value = getattr(pipeline, name)
+        if name not in ("DatasetError", "PROGRESS_PROTOCOL_ENV"):
+            assert any(getattr(h, name, None) is value for h in homes), name
+    assert pipeline.PROGRESS_PROTOCOL_ENV == progress.PROTOCOL_ENV == "NS_PROGRESS_PROTOCOL"
+    # What the one-module pipeline exported, and what datagen/blender/render.py imports from it.
+    assert {"ROOM_CLASS", "DatasetError", "ManifestStore", "PipelineError", "PlannedInstance", "RunOptions",
+            "RunSummary", "instance_id", "instance_seed", "parse_shard", "plan", "record_from_directory",
+            "render_dataset", "settings_differences", "shard", "worker_command", "RENDER_SCRATCH_PREFIX",
+            "make_owned_dir", "scratch_base", "sweep_dead_owned_dirs"} <= set(pipeline.__all__)
+
+
+# ----------------------------------------------------------------------------------------------
 # Seeds and shards (no rendering)
 
 
 def test_instance_seeds_are_pinned_and_independent_of_the_rest_of_the_job() -> None:
     # Pinned values: changing instance_seed silently would change every dataset ever rendered.
-    assert pipeline.instance_seed(0, "chair", 0) == 46978475
-    assert pipeline.instance_seed(0, "chair", 1) == 1231700899
-    assert pipeline.instance_seed(0, "mug", 1) == 1223956556
-    assert pipeline.instance_seed(0, "room", 0) == 1936615676
+    assert planning.instance_seed(0, "chair", 0) == 46978475
+    assert planning.instance_seed(0, "chair", 1) == 1231700899
+    assert planning.instance_seed(0, "mug", 1) == 1223956556
+    assert planning.instance_seed(0, "room", 0) == 1936615676
 
-    small = {p.id: p.seed for p in pipeline.plan(JobSpec(classes=["mug", "chair"], instances=2, seed=5))}
-    big = {p.id: p.seed for p in pipeline.plan(JobSpec(classes=["chair", "lamp", "mug"], instances=5,
+    small = {p.id: p.seed for p in planning.plan(JobSpec(classes=["mug", "chair"], instances=2, seed=5))}
+    big = {p.id: p.seed for p in planning.plan(JobSpec(classes=["chair", "lamp", "mug"], instances=5,
                                                        rooms=2, seed=5))}
     assert set(small) < set(big)
     assert all(big[k] == v for k, v in small.items())  # adding classes/instances/rooms changes nothing
     assert len(set(big.values())) == len(big)  # distinct instances, distinct seeds
     assert all(0 <= s < 2**31 for s in big.values())
-    other = {p.id: p.seed for p in pipeline.plan(JobSpec(classes=["chair", "mug"], instances=2, seed=6))}
+    other = {p.id: p.seed for p in planning.plan(JobSpec(classes=["chair", "mug"], instances=2, seed=6))}
     assert all(other[k] != v for k, v in small.items())  # the root seed matters
-    ids = [p.id for p in pipeline.plan(JobSpec(classes=["mug", "chair"], instances=2, rooms=1))]
+    ids = [p.id for p in planning.plan(JobSpec(classes=["mug", "chair"], instances=2, rooms=1))]
     assert ids == ["chair/000000", "chair/000001", "mug/000000", "mug/000001", "room/000000"]
 
 
 @pytest.mark.parametrize("n_instances", [1, 7, 24])
 def test_shards_partition_the_plan(n_instances: int) -> None:
-    everything = pipeline.plan(JobSpec(classes=["chair", "mug", "car"], instances=n_instances, rooms=2))
+    everything = planning.plan(JobSpec(classes=["chair", "mug", "car"], instances=n_instances, rooms=2))
     ids = [p.id for p in everything]
     for n in (1, 2, 3, 5):
-        parts = [[p.id for p in pipeline.shard(everything, i, n)] for i in range(1, n + 1)]
+        parts = [[p.id for p in planning.shard(everything, i, n)] for i in range(1, n + 1)]
         flat = [i for part in parts for i in part]
         assert sorted(flat) == sorted(ids) and len(flat) == len(set(flat))  # union = all, disjoint
         sizes = [len(p) for p in parts]
         assert max(sizes) - min(sizes) <= 1
         # The partition depends on the job, not on the order the plan was given in.
         shuffled = [everything[k] for k in np.random.default_rng(n).permutation(len(everything))]
-        assert [[p.id for p in pipeline.shard(shuffled, i, n)] for i in range(1, n + 1)] == parts
+        assert [[p.id for p in planning.shard(shuffled, i, n)] for i in range(1, n + 1)] == parts
 
 
 @pytest.mark.parametrize("text", ["0/2", "3/2", "1/0", "a/b", "1", "1/2/3", ""])
 def test_parse_shard_rejects(text: str) -> None:
     with pytest.raises(ValueError, match=r"i/N|1 <= i <= N"):
-        pipeline.parse_shard(text)
-    assert pipeline.parse_shard("2/3") == (2, 3)
+        planning.parse_shard(text)
+    assert planning.parse_shard("2/3") == (2, 3)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -175,14 +296,14 @@ def _fake_render_job(fail: set[str]):
 
 def test_failed_instances_are_recorded_and_retried(tmp_path: Path) -> None:
     job = JobSpec(classes=["chair", "mug"], instances=2, seed=1, settings=RenderSettings(views=3))
-    opts = pipeline.RunOptions(in_process=True, progress="none")
-    s = pipeline.render_dataset(tmp_path / "ds", job, opts, run_job=_fake_render_job({"mug/000001"}))
+    opts = coordinator.RunOptions(in_process=True, progress="none")
+    s = coordinator.render_dataset(tmp_path / "ds", job, opts, run_job=_fake_render_job({"mug/000001"}))
     assert s.rendered == 3 and list(s.failed) == ["mug/000001"] and s.views == 9
     doc = read_json(tmp_path / "ds" / "manifest.json")
     assert doc["instances"]["mug/000001"]["status"] == "failed"
     assert "ShapeBuildError" in doc["instances"]["mug/000001"]["error"]
     assert "mug/000001" not in [i for lst in splits(tmp_path / "ds").values() for i in lst]
-    s = pipeline.render_dataset(tmp_path / "ds", job, opts, run_job=_fake_render_job(set()))
+    s = coordinator.render_dataset(tmp_path / "ds", job, opts, run_job=_fake_render_job(set()))
     assert (s.skipped, s.rendered, s.failed) == (3, 1, {})
     assert read_json(tmp_path / "ds" / "manifest.json")["instances"]["mug/000001"]["status"] == "complete"
 
@@ -195,8 +316,8 @@ def test_progress_protocol_for_the_blender_addon(tmp_path: Path, monkeypatch) ->
     monkeypatch.setenv("NS_PROGRESS_PROTOCOL", "1")
     stream = io.StringIO()
     job = JobSpec(classes=["chair"], instances=2, settings=RenderSettings(views=3))
-    pipeline.render_dataset(tmp_path / "ds", job, pipeline.RunOptions(in_process=True, stream=stream),
-                            run_job=_fake_render_job(set()))
+    coordinator.render_dataset(tmp_path / "ds", job, coordinator.RunOptions(in_process=True, stream=stream),
+                               run_job=_fake_render_job(set()))
     lines = stream.getvalue().splitlines()
     assert lines[0] == "NS_PROGRESS 0 2 render"
     assert re.fullmatch(r"NS_PROGRESS 1 2 chair/000000 complete, [\d.]+ views/s", lines[1])
@@ -206,9 +327,9 @@ def test_progress_protocol_for_the_blender_addon(tmp_path: Path, monkeypatch) ->
 def test_refuses_a_folder_that_is_not_a_dataset(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("mine")
     job = JobSpec(classes=["chair"], instances=1)
-    with pytest.raises(pipeline.PipelineError, match="not a datagen dataset"):
-        pipeline.render_dataset(tmp_path, job, pipeline.RunOptions(in_process=True, progress="none"),
-                                run_job=_fake_render_job(set()))
+    with pytest.raises(errors.PipelineError, match="not a datagen dataset"):
+        coordinator.render_dataset(tmp_path, job, coordinator.RunOptions(in_process=True, progress="none"),
+                                   run_job=_fake_render_job(set()))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 
@@ -225,11 +346,13 @@ def test_worker_crash_fails_that_instance_and_the_run_goes_on(tmp_path: Path) ->
         "    (out_dir / 'cameras.json').write_text(json.dumps({'format_version': 1, 'views': []}))\n"
         "    return {'seed': seed, 'status': 'complete', 'views': 0, 'sha256': {}}\n"
     )
-    env = _env(DATAGEN_RENDER_FN="crashy:render", PYTHONPATH=f"{ROOT}{os.pathsep}{tmp_path}")
+    env = _env(DATAGEN_RENDER_FN="crashy:render", PYTHONPATH=f"{ROOT}{os.pathsep}{tmp_path}",
+               NS_PROGRESS_PROTOCOL="1")  # as the add-on runs it: the error also as NS_ERROR
     r = datagen("render", str(tmp_path / "ds"), "--classes", "chair,mug", "--instances", "2",
                 "--no-progress", env=env)
     assert r.returncode == 1, r.stderr
     assert "2 instance(s) failed" in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.splitlines()[-1].startswith("NS_ERROR 2 instance(s) failed (first: mug/000000: ")
     doc = read_json(tmp_path / "ds" / "manifest.json")
     assert {k: v["status"] for k, v in doc["instances"].items()} == {
         "chair/000000": "complete", "chair/000001": "complete", "mug/000000": "failed", "mug/000001": "failed"}
@@ -241,20 +364,20 @@ def test_concurrent_runs_on_one_folder_are_refused(tmp_path: Path) -> None:
     fcntl = pytest.importorskip("fcntl")
     out = tmp_path / "ds"
     job = JobSpec(classes=["chair"], instances=2)
-    opts = pipeline.RunOptions(in_process=True, progress="none")
-    pipeline.render_dataset(out, job, opts, run_job=_fake_render_job(set()))
-    with open(out / pipeline.RUN_LOCK, "a") as held:  # an unsharded run in progress
+    opts = coordinator.RunOptions(in_process=True, progress="none")
+    coordinator.render_dataset(out, job, opts, run_job=_fake_render_job(set()))
+    with open(out / manifest.RUN_LOCK, "a") as held:  # an unsharded run in progress
         fcntl.flock(held, fcntl.LOCK_EX)
-        with pytest.raises(pipeline.PipelineError, match="another datagen render"):
-            pipeline.render_dataset(out, job, pipeline.RunOptions(in_process=True, progress="none",
-                                                                  shard=(1, 2)))
-    with open(out / pipeline.RUN_LOCK, "a") as held:  # a shard in progress
+        with pytest.raises(errors.PipelineError, match="another datagen render"):
+            coordinator.render_dataset(out, job, coordinator.RunOptions(in_process=True, progress="none",
+                                                                        shard=(1, 2)))
+    with open(out / manifest.RUN_LOCK, "a") as held:  # a shard in progress
         fcntl.flock(held, fcntl.LOCK_SH)
-        with pytest.raises(pipeline.PipelineError, match="another datagen render"):
-            pipeline.render_dataset(out, job, opts)
+        with pytest.raises(errors.PipelineError, match="another datagen render"):
+            coordinator.render_dataset(out, job, opts)
         # ... but another shard may run beside it
-        s = pipeline.render_dataset(out, job, pipeline.RunOptions(in_process=True, progress="none",
-                                                                  shard=(2, 2)))
+        s = coordinator.render_dataset(out, job, coordinator.RunOptions(in_process=True, progress="none",
+                                                                        shard=(2, 2)))
         assert s.planned == 1 and s.skipped == 1
 
 
@@ -317,8 +440,8 @@ def test_kill_9_then_rerun_completes_identically(reference: Path, tmp_path: Path
     time.sleep(0.3)  # the worker dies with its parent (PR_SET_PDEATHSIG)
     # What the killed run left outside the dataset: its worker's TMPDIR with Blender's session
     # folder, and (in /dev/shm) the worker's render scratch folder.
-    assert list(tmp.glob(f"{pipeline.WORKER_TMP_PREFIX}{proc.pid}-*/blender_*"))
-    scratch = [p for w in workers for p in pipeline.scratch_base().glob(f"{pipeline.RENDER_SCRATCH_PREFIX}{w}-*")]
+    assert list(tmp.glob(f"{WORKER_TMP_PREFIX}{proc.pid}-*/blender_*"))
+    scratch = [p for w in workers for p in scratch_base().glob(f"{RENDER_SCRATCH_PREFIX}{w}-*")]
     if list(Path("/proc/self/task").glob("*/children")):  # Linux: the worker's pid was seen
         assert len(workers) == 1 and len(scratch) == 1, (workers, scratch)
     done = [d for d in IDS if (out / d).is_dir()]
