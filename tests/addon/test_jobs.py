@@ -279,7 +279,7 @@ def test_commands() -> None:
 def test_commands_parse_with_the_real_clis() -> None:
     """Contract: the command lines the add-on builds are accepted by datagen's and core's own
     argument parsers (nothing runs)."""
-    datagen_cli = pytest.importorskip("datagen.cli")
+    import datagen.cli as datagen_cli
     cmd = jobs.datagen_render_command(
         ["py", "-m", "datagen"], out="/o", classes=["chair"], instances=2, views=3, resolution=32, seed=5, samples=4
     )
@@ -287,7 +287,7 @@ def test_commands_parse_with_the_real_clis() -> None:
     assert (ns.command, ns.out_option, ns.classes, ns.instances, ns.views, ns.resolution, ns.seed, ns.samples) == (
         "render", Path("/o"), "chair", 2, 3, 32, 5, 4,
     )  # fmt: skip
-    core_cli = pytest.importorskip("core.cli")
+    import core.cli as core_cli
     cmd = jobs.core_reconstruct_command(
         "py", checkpoint="c.pt", dataset="/d", instance="chair/000001", out="/b", method="onet", device="cpu"
     )

@@ -1,15 +1,13 @@
 """Our K and c2w put points exactly where Blender's own projection puts them (bpy 4.5 and 5.0)."""
 
+import bpy  # the Blender-side suite always has bpy (scripts/test.sh): without it, it must fail
 import numpy as np
 import pytest
+from bpy_extras.object_utils import world_to_camera_view
+from mathutils import Matrix, Vector
 
-bpy = pytest.importorskip("bpy")  # the Blender-side suite always has bpy; see scripts/test.sh
-
-from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
-from mathutils import Matrix, Vector  # noqa: E402
-
-from datagen import conventions as cv  # noqa: E402
-from datagen.blender import camera as bcam  # noqa: E402
+from datagen import conventions as cv
+from datagen.blender import camera as bcam
 
 
 @pytest.fixture()

@@ -108,7 +108,6 @@ def test_export_and_preview_through_the_cli(dataset: Path, tmp_path: Path) -> No
             "-o", "colour=1")
     assert r.returncode == 2 and "--option" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()
-    pytest.importorskip("datagen.preview", reason="datagen.preview has not landed")
     r = run(sys.executable, "-m", "datagen", "preview", str(dataset), "--out", str(tmp_path / "pv"))
     assert r.returncode == 0, r.stderr
     pngs = [Path(p) for p in r.stdout.split()]

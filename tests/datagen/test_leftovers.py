@@ -24,9 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+import bpy  # noqa: F401  (the Blender-side suite always has bpy: a venv without it must fail)
 import pytest
-
-pytest.importorskip("bpy")
 
 from datagen import coordinator
 from datagen.blender import render as R

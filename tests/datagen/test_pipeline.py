@@ -361,7 +361,7 @@ def test_worker_crash_fails_that_instance_and_the_run_goes_on(tmp_path: Path) ->
 
 
 def test_concurrent_runs_on_one_folder_are_refused(tmp_path: Path) -> None:
-    fcntl = pytest.importorskip("fcntl")
+    import fcntl
     out = tmp_path / "ds"
     job = JobSpec(classes=["chair"], instances=2)
     opts = coordinator.RunOptions(in_process=True, progress="none")
