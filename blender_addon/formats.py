@@ -348,21 +348,21 @@ def views_from_dataset_views(
     return out
 
 
-#: Blender's glTF importer turns glTF's +Y up into +Z up, (x, y, z) -> (x, -z, y). core writes
-#: mesh.glb with trimesh straight from world (Z-up) coordinates, so that turn is undone.
-GLTF_TO_BLENDER = np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])
-
-
-def _bundle_mesh(bundle: Bundle, textured: bool) -> MeshSpec:
+def _bundle_mesh(bundle: Bundle, textured: bool) -> MeshSpec | None:
     """The bundle's mesh file: with ``textured``, core's textured export (mesh_obj, else mesh_glb)
-    when the bundle has one, else ``mesh``."""
+    when the bundle has one, else ``mesh``; None for a bundle of a method without a mesh.
+
+    Blender's glTF importer turns glTF's +Y up into +Z up, the inverse of
+    ``conventions.Z_UP_TO_Y_UP``. core writes mesh.glb with trimesh straight from world (Z-up)
+    coordinates, so that turn is undone by ``up_axis_rotation("y")`` after the import."""
     if textured:
         obj, glb = bundle.file("mesh_obj"), bundle.file("mesh_glb")
         if obj is not None:
             return MeshSpec(obj)
         if glb is not None:
-            return MeshSpec(glb, GLTF_TO_BLENDER.T.copy())
-    return MeshSpec(bundle.mesh_path)
+            return MeshSpec(glb, cv.up_axis_rotation("y"))
+    path = bundle.file("mesh")
+    return None if path is None else MeshSpec(path)
 
 
 def _source_instance_root(bundle: Bundle) -> Path | None:
@@ -401,8 +401,8 @@ def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, te
     src = bundle.source or {}
     mesh = _bundle_mesh(bundle, textured)
     name = f"{bundle.method} {src.get('instance', bundle.root.name)}".strip()
-    spec = SceneSpec(name=name, source=bundle.root / "bundle.json", meshes=[mesh])
-    if check_mesh_file(mesh.path) == 0:
+    spec = SceneSpec(name=name, source=bundle.root / "bundle.json", meshes=[] if mesh is None else [mesh])
+    if mesh is not None and check_mesh_file(mesh.path) == 0:
         # core writes an empty mesh when the occupancy never crosses the threshold: still a bundle
         spec.meshes = []
         spec.warnings.append(f"{mesh.path}: the reconstruction is empty (0 vertices); importing the cameras only")
@@ -427,30 +427,11 @@ def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, te
     return spec
 
 
-def _instance_loc_scale(root: Path) -> tuple[np.ndarray, float, list[str]]:
-    """loc, scale (world = canonical * scale + loc) from pointcloud.npz or points.npz."""
-    warnings = []
-    for name in (ds.POINTCLOUD, ds.POINTS):
-        p = root / name
-        if not p.is_file():
-            continue
-        try:
-            with np.load(p, allow_pickle=False) as z:
-                loc = np.asarray(z["loc"], dtype=np.float64).reshape(3) if "loc" in z.files else np.zeros(3)
-                scale = float(np.asarray(z["scale"]).reshape(())) if "scale" in z.files else 1.0
-        except Exception as e:
-            raise InputError(p, f"not a readable .npz file ({e})") from None
-        if not (np.all(np.isfinite(loc)) and math.isfinite(scale) and scale > 0):
-            raise InputError(p, f"loc/scale must be finite with scale > 0, got {loc.tolist()}, {scale}")
-        return loc, scale, warnings
-    warnings.append(f"{root}: no pointcloud.npz/points.npz, mesh placed with loc 0, scale 1")
-    return np.zeros(3), 1.0, warnings
-
-
 def read_instance_spec(path: str | os.PathLike[str], want_images: bool = False) -> SceneSpec:
     """A dataset instance folder ``<dataset>/<class>/<instance>`` (cameras.json + mesh.ply).
 
-    The mesh is stored in the canonical frame and placed with the instance's ``loc``/``scale``;
+    The mesh is stored in the canonical frame and placed with the instance's ``loc``/``scale``
+    (``datagen.dataset.read_frame``: pointcloud.npz, else points.npz; neither is an error);
     cameras are in the world frame.
     """
     root = Path(path)
@@ -466,11 +447,9 @@ def read_instance_spec(path: str | os.PathLike[str], want_images: bool = False) 
     if mesh.exists() and check_mesh_file(mesh) == 0:
         warnings.append(f"{mesh}: the mesh is empty (0 vertices); importing the cameras only")
     elif mesh.exists():
-        loc, scale, warnings = _instance_loc_scale(root)
-        M = np.eye(4)
-        M[:3, :3] *= scale
-        M[:3, 3] = loc
-        meshes.append(MeshSpec(mesh, M))
+        # The mesh is canonical; pointcloud.npz (else points.npz) says where it lies in the world.
+        loc, scale = ds.read_frame(root)
+        meshes.append(MeshSpec(mesh, cv.canonical_to_world_matrix(loc, scale)))
     else:
         warnings.append(f"{mesh}: no mesh, importing cameras only")
     name = f"{root.parent.name}/{root.name}" if root.parent.name else root.name
@@ -528,12 +507,53 @@ def _resolve_nerf_image(folder: Path, file_path: str, source: Path, what: str, r
     return resolve_reference(folder, file_path + ".png", source, what, root)
 
 
+def export_frame(doc: dict[str, Any], path: Path) -> np.ndarray | None:
+    """The similarity that takes a transforms.json's world back to its dataset's, when the file is
+    one of our NeRF exports (``neural_scenes`` block: export world = ``scene_scale`` *
+    (``up_axis_rotation(up_axis)`` @ dataset world), ``datagen.exporters.nerf``), else None."""
+    meta = doc.get("neural_scenes")
+    if meta is None:
+        return None
+    if not isinstance(meta, dict):
+        raise InputError(path, f"neural_scenes must be an object, got {type(meta).__name__}")
+    scale = _num(meta, "scene_scale", path, "neural_scenes.")
+    scale = 1.0 if scale is None else scale
+    if not scale > 0:
+        raise InputError(path, f"neural_scenes.scene_scale must be a positive number, got {scale}")
+    up_axis = meta.get("up_axis", "z")
+    if up_axis not in cv.UP_AXES:
+        raise InputError(path, f"neural_scenes.up_axis must be one of {list(cv.UP_AXES)}, got {up_axis!r}")
+    return cv.similarity(1.0 / scale, cv.up_axis_rotation(up_axis)[:3, :3].T)
+
+
+def _nerf_pose(T: np.ndarray, path: Path, where: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(c2w, camera-object scale or None)`` of a ``transform_matrix`` (Blender ``matrix_world``).
+
+    A matrix with a positive scale (uniform or not) on its axes is what BlenderNeRF writes for a
+    scaled camera object; Blender renders that camera as the unscaled one, so the scale is removed
+    (``conventions.pose_without_scale``). Shear and mirrors are refused: no camera renders them."""
+    try:
+        return cv.matrix_world_to_c2w(T), None
+    except cv.ConventionError as rigid:
+        try:
+            pose, scale = cv.pose_without_scale(T)
+        except cv.ConventionError as e:
+            raise InputError(path, f"{where}transform_matrix: {rigid}; it is not a scaled camera either: {e}") from None
+        return cv.matrix_world_to_c2w(pose), scale
+
+
 def parse_nerf_doc(
     doc: Any, path: Path, want_images: bool, prefix: str = "", root: str | None = None
 ) -> tuple[list[ViewSpec], list[str]]:
     """Validate one parsed transforms.json; intrinsics may be global or per frame. Every
     ``file_path`` must stay inside ``root`` (default: the file's folder; see resolve_reference),
-    with images off too: the path also names the camera and may give its size."""
+    with images off too: the path also names the camera and may give its size.
+
+    Accepted with a warning, as Blender itself would render them (BlenderNeRF writes both):
+    ``w``/``h`` that are not whole pixels (a resolution percentage) are truncated as Blender's
+    renderer does and K rescaled to that size (``conventions.K_at_rendered_size``); a
+    ``transform_matrix`` of a scaled camera object has its scale removed. One of our own exports
+    (``neural_scenes.scene_scale`` / ``up_axis``) is brought back to its dataset's world."""
     if not isinstance(doc, dict):
         raise InputError(path, "top level must be a JSON object")
     frames = doc.get("frames")
@@ -543,6 +563,9 @@ def parse_nerf_doc(
     distortion = [k for k in ("k1", "k2", "k3", "k4", "p1", "p2") if _num(doc, k, path, "")]
     if distortion:
         warnings.append(f"{path}: lens distortion ({', '.join(distortion)}) is ignored")
+    back = export_frame(doc, path)
+    fractional: dict[tuple[float, float], list[int]] = {}
+    scaled: list[tuple[int, np.ndarray]] = []
     views = []
     for i, fr in enumerate(frames):
         where = f"frames[{i}]."
@@ -552,11 +575,13 @@ def parse_nerf_doc(
             raise InputError(path, f"{where}transform_matrix is missing")
         try:
             T = np.asarray(fr["transform_matrix"], dtype=np.float64)
-            c2w = cv.matrix_world_to_c2w(T)
-        except cv.ConventionError as e:
-            raise InputError(path, f"{where}transform_matrix: {e}") from None
         except (TypeError, ValueError) as e:
             raise InputError(path, f"{where}transform_matrix must be a 4x4 numeric matrix ({e})") from None
+        c2w, obj_scale = _nerf_pose(T, path, where)
+        if obj_scale is not None:
+            scaled.append((i, obj_scale))
+        if back is not None:
+            c2w = cv.transform_pose(c2w, back)
 
         def get(key: str, fr: dict = fr, where: str = where) -> float | None:
             v = _num(fr, key, path, where)
@@ -574,10 +599,8 @@ def parse_nerf_doc(
                     f"{where}: no w/h in {path.name} and the image to read the size from is missing",
                 )
             w, h = image_size(image)
-        if w <= 0 or h <= 0 or w != int(w) or h != int(h):
-            raise InputError(path, f"{where}w and h must be positive integers, got {w}, {h}")
-        W, H = int(w), int(h)
-        check_resolution(W, H, path, f"frames[{i}]: ")
+        if not (w >= 1 and h >= 1):
+            raise InputError(path, f"{where}w and h must be at least 1 pixel, got {w}, {h}")
         fl_x, fl_y = get("fl_x"), get("fl_y")
         if fl_x is None and fl_y is None:
             ax, ay = get("camera_angle_x"), get("camera_angle_y")
@@ -586,21 +609,25 @@ def parse_nerf_doc(
             if ax is not None:
                 if not 0 < ax < math.pi:
                     raise InputError(path, f"camera_angle_x must be in (0, pi) radians, got {ax}")
-                fl_x = 0.5 * W / math.tan(0.5 * ax)
+                fl_x = 0.5 * w / math.tan(0.5 * ax)
             if ay is not None:
                 if not 0 < ay < math.pi:
                     raise InputError(path, f"camera_angle_y must be in (0, pi) radians, got {ay}")
-                fl_y = 0.5 * H / math.tan(0.5 * ay)
+                fl_y = 0.5 * h / math.tan(0.5 * ay)
         fl_x = fl_x if fl_x is not None else fl_y
         fl_y = fl_y if fl_y is not None else fl_x
         cx, cy = get("cx"), get("cy")
         K = np.array(
-            [[fl_x, 0.0, W / 2.0 if cx is None else cx], [0.0, fl_y, H / 2.0 if cy is None else cy], [0.0, 0.0, 1.0]]
+            [[fl_x, 0.0, w / 2.0 if cx is None else cx], [0.0, fl_y, h / 2.0 if cy is None else cy], [0.0, 0.0, 1.0]]
         )
         try:
-            K = cv.check_K(K)
+            # Blender renders int(w) x int(h) pixels over the sensor: K follows (whole sizes: as is).
+            K, W, H = cv.K_at_rendered_size(K, w, h)
         except cv.ConventionError as e:
             raise InputError(path, f"{where}: {e}") from None
+        if (W, H) != (w, h):
+            fractional.setdefault((w, h), []).append(i)
+        check_resolution(W, H, path, f"frames[{i}]: ")
         check_blender_camera(K, W, H, path, f"frames[{i}]: ")
         if want_images:
             if image is None:
@@ -608,7 +635,29 @@ def parse_nerf_doc(
             check_image(image, f"{path.name} {where}file_path")
         name = Path(file_path).stem if file_path else f"frame_{i:04d}"
         views.append(ViewSpec(f"{prefix}{name}", K, c2w, W, H, image if want_images else None))
+    for (w, h), idx in fractional.items():
+        warnings.append(
+            f"{path}: {_frames(idx, len(frames))} w x h = {w:g} x {h:g} is not a whole number of pixels "
+            f"(a resolution percentage, as BlenderNeRF writes it); Blender renders {int(w)} x {int(h)} "
+            "pixels, so the cameras were imported at that size with K rescaled to it"
+        )
+    if scaled:
+        i, scale = scaled[0]
+        warnings.append(
+            f"{path}: {_frames([j for j, _ in scaled], len(frames))} transform_matrix carries a camera-object "
+            f"scale (frames[{i}]: {', '.join(f'{x:.6g}' for x in scale)}; BlenderNeRF writes it for a scaled "
+            "camera); Blender renders a scaled camera as the unscaled one, so the scale was removed"
+        )
     return views, warnings
+
+
+def _frames(indices: list[int], total: int) -> str:
+    """'frames[3]:', 'all 12 frames:' or '5 of 12 frames (first frames[2]):' for a warning."""
+    if len(indices) == 1:
+        return f"frames[{indices[0]}]:"
+    if len(indices) == total:
+        return f"all {total} frames:"
+    return f"{len(indices)} of {total} frames (first frames[{indices[0]}]):"
 
 
 def read_nerf_spec(
@@ -642,7 +691,8 @@ def read_nerf_spec(
         if ply:  # nerfstudio's optional point cloud, in the same world frame
             mesh = resolve_reference(f.parent, ply, f, "ply_file_path", root)
             check_mesh_file(mesh)
-            spec.meshes.append(MeshSpec(mesh))
+            back = export_frame(doc, f)
+            spec.meshes.append(MeshSpec(mesh) if back is None else MeshSpec(mesh, back))
     return spec
 
 

@@ -25,6 +25,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from ..datagen import conventions as cv
 from ..datagen.blender.camera import set_camera_K_c2w
 from . import formats, frusta
 from .formats import InputError, SceneSpec, ViewSpec
@@ -92,28 +93,20 @@ class ImportResult:
 
 
 def up_rotation(up_axis: str) -> np.ndarray:
-    """3x3 rotation taking the file's up axis to Blender's +Z."""
-    if up_axis == "Z":
-        return np.eye(3)
-    # +90 degrees about X: +Y -> +Z, +Z -> -Y
-    return np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    """3x3 rotation taking the file's up axis to Blender's +Z: the inverse (transpose) of
+    ``conventions.up_axis_rotation`` (for "Y": +Y -> +Z, +Z -> -Y, +90 degrees about X)."""
+    return cv.up_axis_rotation(up_axis.lower())[:3, :3].T
 
 
 def world_transform(options: ImportOptions) -> np.ndarray:
     """4x4 file-world -> Blender-world (rotation and uniform scale) applied to meshes."""
-    A = np.eye(4)
-    A[:3, :3] = options.scale * up_rotation(options.up_axis)
-    return A
+    return cv.similarity(options.scale, up_rotation(options.up_axis))
 
 
 def transform_c2w(c2w: np.ndarray, options: ImportOptions) -> np.ndarray:
     """The same view in the transformed world: rotate the pose, scale only its position (a
     camera's matrix must stay rigid; scaling the world does not change what a camera sees)."""
-    R = up_rotation(options.up_axis)
-    out = np.eye(4)
-    out[:3, :3] = R @ c2w[:3, :3]
-    out[:3, 3] = options.scale * (R @ c2w[:3, 3])
-    return out
+    return cv.transform_pose(c2w, world_transform(options))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -203,12 +203,27 @@ class NS_OT_render_dataset(bpy.types.Operator):
         return _run_reporting(self, run)
 
 
-def _import_after(path: Path, options: importers.ImportOptions, kind: str) -> Callable[[jobs.Job], str]:
+def _import_after(
+    path: Path, options: importers.ImportOptions, kind: str, keep_images_from: Path | None = None
+) -> Callable[[jobs.Job], str]:
+    """A completion callback that imports what the job wrote. ``keep_images_from``: a folder about
+    to be deleted (the selection's temporary dataset): images loaded from it are packed into the
+    .blend file, so the imported cameras keep them."""
+
     def on_done(job: jobs.Job) -> str:
         result = importers.IMPORTERS[kind](path, bpy.context, options)
+        if keep_images_from is not None:
+            _pack_images_under(keep_images_from)
         return f"imported {len(result.cameras)} camera(s), {len(result.meshes)} mesh object(s) into '{result.collection.name}'"
 
     return on_done
+
+
+def _pack_images_under(folder: Path) -> None:
+    root = Path(folder).resolve()
+    for img in bpy.data.images:
+        if img.packed_file is None and img.filepath and Path(bpy.path.abspath(img.filepath)).resolve().is_relative_to(root):
+            img.pack()
 
 
 class NS_OT_render_selection(bpy.types.Operator):
@@ -290,6 +305,7 @@ class NS_OT_reconstruct(bpy.types.Operator):
                 # core refuses it too, but only after seconds of loading: tell the user now.
                 check_replaceable(out, is_bundle_dir, "reconstruction bundle", inputs=(dataset,) if dataset else ())
             first = None
+            tmp_ds: Path | None = None
             if dataset is None:
                 settings = selection_dataset.SelectionRenderSettings(views=self.selection_views, resolution=64, samples=8)
                 tmp_ds = make_temp_dir(None, "ns-selection-")
@@ -301,32 +317,40 @@ class NS_OT_reconstruct(bpy.types.Operator):
                 dataset, instance = tmp_ds, "selection/input"
             else:
                 instance = self.instance
-            out = out or make_temp_dir(None, "ns-bundle-")
-            cmd = jobs.core_reconstruct_command(
-                python,
-                checkpoint=ckpt,
-                dataset=dataset,
-                instance=instance,
-                out=out,
-                method=None if self.method == "AUTO" else self.method,
-                device=self.device or None,
-            )
-            env = jobs.child_env(preferences.child_pythonpath(prefs, for_core=True))
-            log = jobs.log_path_for(preferences.log_dir(prefs), "reconstruct")
-            if first is None:
-                job: jobs.Job = jobs.ProcessJob(cmd, log, label="reconstruct", env=env)
-            else:
-                job = jobs.StepJob(
-                    _then_process(first, lambda: jobs.ProcessJob(cmd, log.with_suffix(".core.log"), label="reconstruct", env=env)),
-                    label="reconstruct",
-                    log_path=log,
+            try:
+                out = out or make_temp_dir(None, "ns-bundle-")
+                cmd = jobs.core_reconstruct_command(
+                    python,
+                    checkpoint=ckpt,
+                    dataset=dataset,
+                    instance=instance,
+                    out=out,
+                    method=None if self.method == "AUTO" else self.method,
+                    device=self.device or None,
                 )
-            on_done = (
-                _import_after(out, props.import_options_from(self), "BUNDLE")
-                if self.import_result
-                else (lambda j: f"bundle written to {out}")
-            )
-            runner.start("reconstruct", job, on_done=on_done)
+                env = jobs.child_env(preferences.child_pythonpath(prefs, for_core=True))
+                log = jobs.log_path_for(preferences.log_dir(prefs), "reconstruct")
+                if first is None:
+                    job: jobs.Job = jobs.ProcessJob(cmd, log, label="reconstruct", env=env)
+                else:
+                    job = jobs.StepJob(
+                        _then_process(first, lambda: jobs.ProcessJob(cmd, log.with_suffix(".core.log"), label="reconstruct", env=env)),
+                        label="reconstruct",
+                        log_path=log,
+                    )
+                on_done = (
+                    _import_after(out, props.import_options_from(self), "BUNDLE", keep_images_from=tmp_ds)
+                    if self.import_result
+                    else (lambda j: f"bundle written to {out}")
+                )
+                # The selection's temporary dataset goes once the bundle is imported, or the job
+                # failed or was cancelled (images the import showed from it are packed first).
+                on_end = None if tmp_ds is None else (lambda j, d=tmp_ds: shutil.rmtree(d, ignore_errors=True))
+                runner.start("reconstruct", job, on_done=on_done, on_end=on_end)
+            except BaseException:
+                if tmp_ds is not None:  # the job never started: nobody else removes it
+                    shutil.rmtree(tmp_ds, ignore_errors=True)
+                raise
             return _finish_or_leave(self, "reconstruct", self.mode, self.timeout)
 
         return _run_reporting(self, run)

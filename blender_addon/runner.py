@@ -22,9 +22,12 @@ TICK_SECONDS = 0.25
 
 #: on_done callbacks return a message for the UI (or raise: the message becomes an error).
 OnDone = Callable[[jobs.Job], str | None]
+#: on_end callbacks clean up after a job, however it ended (finished, failed, cancelled).
+OnEnd = Callable[[jobs.Job], None]
 
 _jobs: dict[str, jobs.Job] = {}
 _on_done: dict[str, OnDone] = {}
+_on_end: dict[str, OnEnd] = {}
 _after: dict[str, tuple[str, str]] = {}  # slot -> (state, message) after the callback ran
 
 
@@ -50,19 +53,27 @@ def is_running(slot: str) -> bool:
     return job is not None and not job.done
 
 
-def start(slot: str, job: jobs.Job, on_done: OnDone | None = None) -> jobs.Job:
-    """Register a started job under ``slot`` (one job per slot) and make sure the timer runs."""
+def start(slot: str, job: jobs.Job, on_done: OnDone | None = None, on_end: OnEnd | None = None) -> jobs.Job:
+    """Register a started job under ``slot`` (one job per slot) and make sure the timer runs.
+
+    ``on_done(job)`` runs once when the job FINISHED (its message is shown; raising fails the
+    job); ``on_end(job)`` runs once after that, whatever the outcome (failed, cancelled, the
+    add-on disabled), for clean-up such as removing a temporary dataset.
+    """
     if slot not in SLOTS:
         raise ValueError(f"unknown job slot {slot!r}; expected one of {SLOTS}")
     if is_running(slot):
         job.cancel()
+        if on_end is not None:
+            on_end(job)
         raise RuntimeError(f"a {slot} job is already running; cancel it first")
     _jobs[slot] = job
     _after.pop(slot, None)
-    if on_done is not None:
-        _on_done[slot] = on_done
-    else:
-        _on_done.pop(slot, None)
+    for table, callback in ((_on_done, on_done), (_on_end, on_end)):
+        if callback is not None:
+            table[slot] = callback
+        else:
+            table.pop(slot, None)
     _sync(slot)
     if not bpy.app.timers.is_registered(tick):
         bpy.app.timers.register(tick, first_interval=TICK_SECONDS, persistent=True)
@@ -85,18 +96,32 @@ def _window_context():
 
 
 def _finish(slot: str) -> None:
-    """Run the completion callback once, on the main thread."""
+    """Run the completion callback once, on the main thread, then the clean-up callback."""
     job = _jobs[slot]
     callback = _on_done.pop(slot, None)
-    if callback is None or job.state != jobs.FINISHED:
-        return
     try:
-        with _window_context():
-            msg = callback(job)
-        _after[slot] = (jobs.FINISHED, msg or "finished")
-    except Exception as e:
-        traceback.print_exc()
-        _after[slot] = (jobs.FAILED, f"finished, then failed: {e}")
+        if callback is None or job.state != jobs.FINISHED:
+            return
+        try:
+            with _window_context():
+                msg = callback(job)
+            _after[slot] = (jobs.FINISHED, msg or "finished")
+        except Exception as e:
+            traceback.print_exc()
+            _after[slot] = (jobs.FAILED, f"finished, then failed: {e}")
+    finally:
+        _end(slot)
+
+
+def _end(slot: str) -> None:
+    """Run the slot's clean-up callback once (a failing clean-up is printed, not raised)."""
+    callback = _on_end.pop(slot, None)
+    job = _jobs.get(slot)
+    if callback is not None and job is not None:
+        try:
+            callback(job)
+        except Exception:
+            traceback.print_exc()
 
 
 def poll(slot: str) -> str | None:
@@ -138,6 +163,7 @@ def cancel(slot: str) -> bool:
         return False
     job.cancel()
     _on_done.pop(slot, None)
+    _end(slot)
     _sync(slot)
     _redraw()
     return True
@@ -213,6 +239,7 @@ def unregister() -> None:
     cancel_all()
     _jobs.clear()
     _on_done.clear()
+    _on_end.clear()
     _after.clear()
     del bpy.types.WindowManager.neural_scenes_jobs
     for c in reversed(_classes):

@@ -5,28 +5,31 @@ the user's objects (with their materials, modifiers and lights) exist only in th
 Exporting them for a child would lose the materials, so the current scene renders them itself,
 one view per timer tick (the UI stays usable between views; cancel takes effect at the next tick).
 
-What is written (``docs/DATASET_FORMAT.md`` layout, through ``datagen.dataset`` writers):
+What is written (``docs/DATASET_FORMAT.md``), through datagen's one instance writer
+(:class:`datagen.writers.InstanceWriter`, numpy only, the renderer's too):
 ``<out>/<class>/<instance>/``: ``mesh.ply`` (the selection's evaluated, triangulated meshes in the
-canonical frame: bounding box centred at 0, longest side 1), ``pointcloud.npz`` (surface samples
-with face normals, canonical frame, ``loc``/``scale`` mapping back to the world), ``cameras.json``
-(world frame), ``rgb/*.png`` (Cycles, transparent film, Standard view transform = sRGB),
+canonical frame of :func:`datagen.conventions.canonical_frame`: bounding box centred at 0, longest
+side 1), ``pointcloud.npz`` (datagen's area-weighted surface samples,
+:func:`datagen.surface.sample_surface`, with face normals, ``loc``/``scale`` mapping back to the
+world), ``cameras.json`` (world frame), ``rgb/*.png`` (Cycles, transparent film, Standard view
+transform = sRGB; Blender's PNG writer, checked to be 8-bit RGBA of the view's size),
 ``depth/*.exr`` and ``normal/*.exr`` (ray cast against the same triangles at pixel centres: exact
-planar depth, no anti-aliased silhouettes), ``params.json``; and ``<out>/manifest.json`` (created, or
-updated when the folder already holds a dataset). No ``points.npz``: occupancy needs a watertight
-mesh, which user meshes rarely are.
+planar depth, no anti-aliased silhouettes), ``params.json``; and ``<out>/manifest.json`` (created,
+or updated when the folder already holds a dataset, under the dataset's manifest lock). No
+``points.npz``: occupancy needs a watertight mesh, which user meshes rarely are.
 
-The instance folder is built under a ``.tmp-`` name and renamed when complete, so a cancelled or
-failed run leaves nothing half-written; the scene's settings are restored either way. An existing
-folder at the instance's place is replaced only when it is a dataset instance
-(``datagen.dataset.is_instance_dir``) or empty: checked before the first view renders and again
-just before the swap, so a user's folder of the same name is never swapped away.
+The instance folder is built under a ``.tmp-`` name and renamed when complete
+(:func:`datagen.writers.new_instance`), so a cancelled or failed run leaves nothing half-written;
+the scene's settings are restored either way. An existing folder at the instance's place is
+replaced only when it is a dataset instance (``datagen.dataset.is_instance_dir``) or empty:
+checked before the first view renders and again just before the swap, so a user's folder of the
+same name is never swapped away.
 """
 
 from __future__ import annotations
 
 import contextlib
 import re
-import shutil
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -39,7 +42,9 @@ from .. import datagen
 from ..datagen import conventions as cv
 from ..datagen import dataset as ds
 from ..datagen.blender.camera import set_camera_K_c2w
-from . import exr
+from ..datagen.manifest import ManifestStore
+from ..datagen.surface import face_areas, sample_surface
+from ..datagen.writers import InstanceWriter, new_instance
 from .formats import InputError
 from .jobs import Progress
 
@@ -106,55 +111,10 @@ def sample_views(bounds: np.ndarray, s: SelectionRenderSettings) -> list[ds.View
     for i, d in enumerate(view_directions(s.views, s.sampler, s.seed)):
         c2w = cv.look_at(centre + dist * d, centre, up=(0.0, 0.0, 1.0))
         views.append(
-            ds.View(
-                K=K, c2w=c2w, width=s.resolution, height=s.resolution,
-                near=max(dist - radius, 1e-4), far=dist + radius,
-                rgb=f"rgb/{i:06d}.png",
-                depth=f"depth/{i:06d}.exr" if s.depth_normals else None,
-                normal=f"normal/{i:06d}.exr" if s.depth_normals else None,
-            )
+            InstanceWriter.view(i, K, c2w, s.resolution, s.resolution, max(dist - radius, 1e-4), dist + radius,
+                                depth=s.depth_normals, normal=s.depth_normals)
         )  # fmt: skip
     return views
-
-
-def canonical_frame(bounds: np.ndarray) -> tuple[np.ndarray, float]:
-    """(loc, scale) of the Occupancy Networks normalisation: world = canonical * scale + loc."""
-    lo, hi = np.asarray(bounds, dtype=np.float64)
-    scale = float((hi - lo).max())
-    return (lo + hi) / 2, scale if scale > 0 else 1.0
-
-
-def ply_bytes(verts: np.ndarray, faces: np.ndarray) -> bytes:
-    """Binary little-endian PLY of a triangle mesh (float32 vertices, int32 indices)."""
-    v = np.ascontiguousarray(verts, dtype="<f4")
-    f = np.ascontiguousarray(faces, dtype="<i4")
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment neural-scenes blender selection\n"
-        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
-    ).encode()
-    rec = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    rec["n"] = 3
-    rec["i"] = f
-    return header + v.tobytes() + rec.tobytes()
-
-
-def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` area-weighted surface samples and their face normals."""
-    rng = np.random.default_rng(seed)
-    tri = verts[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = np.linalg.norm(cross, axis=1)
-    if area.sum() <= 0:
-        raise ValueError("the selection's surface has zero area")
-    idx = rng.choice(len(faces), size=n, p=area / area.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    t = tri[idx]
-    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
-    nrm = cross[idx] / np.maximum(area[idx], 1e-30)[:, None]
-    return pts, nrm
 
 
 def safe_name(name: str) -> str:
@@ -266,23 +226,21 @@ def validate_selection(context: Any) -> list[Any]:
 
 
 def _update_manifest(out: Path, instance_id: str, record: dict[str, Any], settings: dict[str, Any], seed: int) -> None:
-    path = out / ds.MANIFEST
-    if path.exists():
-        doc = ds.validate_manifest(ds.read_json(path), path)
-    else:
-        doc = ds.new_manifest(
-            seed=seed,
-            settings=settings,
-            classes=[],
-            generator_version=datagen.__version__,
-            blender_version=bpy.app.version_string,
-            extra={"source": "blender selection (neural_scenes add-on)"},
-        )
-    cls = instance_id.split("/")[0]
-    if cls not in doc["classes"]:
-        doc["classes"].append(cls)
-    doc["instances"][instance_id] = record
-    ds.atomic_write_json(path, doc)
+    """Add the instance's record to ``out/manifest.json`` (created when absent), read-modify-write
+    under the dataset's manifest lock, as the renderer's runs do (``datagen.manifest``), so a
+    render run writing the same dataset at the same time loses neither's records."""
+    base = ds.new_manifest(
+        seed=seed,
+        settings=settings,
+        classes=[],
+        generator_version=datagen.__version__,
+        blender_version=bpy.app.version_string,
+        extra={"source": "blender selection (neural_scenes add-on)"},
+    )
+    store = ManifestStore(out, base)
+    store.classes.add(instance_id.split("/")[0])
+    with store.locked() as doc:  # re-reads an existing manifest under the lock
+        doc["instances"][instance_id] = record
 
 
 def render_selection_steps(
@@ -313,9 +271,12 @@ def render_selection_steps(
     verts, faces = selection_triangles(objects, depsgraph)
     if len(faces) == 0:
         raise InputError(out, "the selected objects have no faces to render")
+    if not face_areas(verts, faces).sum() > 0:
+        raise InputError(out, "the selected objects' faces have no area (nothing to sample or see)")
+    loc, scale = cv.canonical_frame(verts)
     bounds = np.stack([verts.min(axis=0), verts.max(axis=0)])
     views = sample_views(bounds, settings)
-    return _render_steps(scene, objects, out, settings, instance_id, verts, faces, views)
+    return _render_steps(scene, objects, out, settings, instance_id, verts, faces, views, (loc, scale))
 
 
 def _render_steps(
@@ -327,99 +288,82 @@ def _render_steps(
     verts: np.ndarray,
     faces: np.ndarray,
     views: list[ds.View],
+    frame: tuple[np.ndarray, float],
 ) -> Iterator[Progress]:
-    bounds = np.stack([verts.min(axis=0), verts.max(axis=0)])
-    loc, scale = canonical_frame(bounds)
-    instance_name = instance_id.split("/")[1]
+    loc, scale = frame
     total = len(views) + 2
     yield Progress(0, total, "preparing")
 
     final = out / instance_id
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = ds.make_temp_dir(final.parent, prefix=f"{ds.TMP_PREFIX}{instance_name}-")
     saved = _Saved()
     created: list[Any] = []
-    complete = False
     try:
-        canon = (verts - loc) / scale
-        ds.atomic_write_bytes(tmp / ds.MESH, ply_bytes(canon, faces))
-        pts, nrm = sample_surface(canon, faces, settings.n_surface, settings.seed)
-        ds.write_pointcloud(tmp / ds.POINTCLOUD, ds.PointCloud(pts, nrm, loc.astype(np.float32), scale))
-        params = {
-            "source": "blender selection",
-            "objects": [o.name for o in objects],
-            "blend_file": bpy.data.filepath,
-            "loc": loc.tolist(),
-            "scale": scale,
-            "settings": asdict(settings),
-        }
-        ds.atomic_write_json(tmp / ds.PARAMS, params)
-        yield Progress(1, total, "mesh and point cloud written")
+        with new_instance(final) as w:
+            canon = cv.world_to_canonical(verts, loc, scale)
+            w.write_mesh(canon, faces)
+            pts, nrm, _ = sample_surface(canon, faces, settings.n_surface, settings.seed)
+            w.write_pointcloud(ds.PointCloud(pts.astype(np.float32), nrm.astype(np.float32), loc, scale))
+            w.write_params(
+                {
+                    "source": "blender selection",
+                    "objects": [o.name for o in objects],
+                    "blend_file": bpy.data.filepath,
+                    "blender_version": bpy.app.version_string,
+                    "loc": [float(x) for x in loc],
+                    "scale": float(scale),
+                    "frame": {
+                        "world": "metric",
+                        "definition": "world = canonical * scale + loc (cameras.json is in the world frame)",
+                    },
+                    "settings": asdict(settings),
+                }
+            )
+            yield Progress(1, total, "mesh and point cloud written")
 
-        # Render only the selection: hide every other renderable object from the render.
-        # Lights stay (they are the user's lighting); with none, a temporary sun lights the views.
-        selected = {o.as_pointer() for o in objects}
-        for o in scene.objects:
-            if o.type in RENDERABLE and o.as_pointer() not in selected and not o.hide_render:
-                saved.set(o, "hide_render", True)
-        if not any(o.type == "LIGHT" and not o.hide_render for o in scene.objects):
-            sun_data = bpy.data.lights.new("ns sun (temporary)", "SUN")
-            sun = bpy.data.objects.new("ns sun (temporary)", sun_data)
-            created += [sun, sun_data]
-            scene.collection.objects.link(sun)
-            sun.rotation_euler = (0.7, 0.2, 0.5)
-            sun_data.energy = 3.0
-        cam_data = bpy.data.cameras.new("ns dataset camera (temporary)")
-        cam = bpy.data.objects.new(cam_data.name, cam_data)
-        created += [cam, cam_data]
-        scene.collection.objects.link(cam)
-        _configure_render(saved, scene, settings.samples)
-        saved.set(scene, "camera", cam)
-        bvh = None
-        if settings.depth_normals:
-            from mathutils.bvhtree import BVHTree
+            # Render only the selection: hide every other renderable object from the render.
+            # Lights stay (they are the user's lighting); with none, a temporary sun lights the views.
+            selected = {o.as_pointer() for o in objects}
+            for o in scene.objects:
+                if o.type in RENDERABLE and o.as_pointer() not in selected and not o.hide_render:
+                    saved.set(o, "hide_render", True)
+            if not any(o.type == "LIGHT" and not o.hide_render for o in scene.objects):
+                sun_data = bpy.data.lights.new("ns sun (temporary)", "SUN")
+                sun = bpy.data.objects.new("ns sun (temporary)", sun_data)
+                created += [sun, sun_data]
+                scene.collection.objects.link(sun)
+                sun.rotation_euler = (0.7, 0.2, 0.5)
+                sun_data.energy = 3.0
+            cam_data = bpy.data.cameras.new("ns dataset camera (temporary)")
+            cam = bpy.data.objects.new(cam_data.name, cam_data)
+            created += [cam, cam_data]
+            scene.collection.objects.link(cam)
+            _configure_render(saved, scene, settings.samples)
+            saved.set(scene, "camera", cam)
+            bvh = None
+            if settings.depth_normals:
+                from mathutils.bvhtree import BVHTree
 
-            bvh = BVHTree.FromPolygons(verts.tolist(), faces.tolist(), all_triangles=True)
-        for i, v in enumerate(views):
-            set_camera_K_c2w(cam, scene, v.K, v.c2w, v.width, v.height)
-            cam_data.clip_start, cam_data.clip_end = v.near * 0.5, v.far * 2.0
-            scene.render.filepath = str(tmp / v.rgb)
-            (tmp / v.rgb).parent.mkdir(parents=True, exist_ok=True)
-            bpy.ops.render.render(write_still=True)
-            if not (tmp / v.rgb).is_file():
-                raise RuntimeError(f"Blender did not write {tmp / v.rgb}")
-            if bvh is not None:
-                depth, normal = raycast_depth_normals(bvh, v)
-                exr.write_depth(tmp / v.depth, depth)
-                exr.write_normal(tmp / v.normal, normal)
-            yield Progress(i + 2, total, "rendering views")
-
-        ds.write_cameras(tmp / ds.CAMERAS, views, extra={"source": "blender selection"})
-        ds.check_replaceable(final, ds.is_instance_dir, "dataset instance")  # it may have appeared meanwhile
-        if final.exists():
-            old = final.with_name(f"{ds.TMP_PREFIX}old-{final.name}")
-            shutil.rmtree(old, ignore_errors=True)
-            final.rename(old)
-            tmp.rename(final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(final)
-        record = {
-            "seed": settings.seed,
-            "status": "complete",
-            "views": len(views),
-            "sha256": {n: ds.sha256_file(final / n) for n in (ds.MESH, ds.CAMERAS, ds.POINTCLOUD)},
-        }
+                bvh = BVHTree.FromPolygons(verts.tolist(), faces.tolist(), all_triangles=True)
+            for i, v in enumerate(views):
+                set_camera_K_c2w(cam, scene, v.K, v.c2w, v.width, v.height)
+                cam_data.clip_start, cam_data.clip_end = v.near * 0.5, v.far * 2.0
+                rgb = w.path(v.rgb)
+                rgb.parent.mkdir(parents=True, exist_ok=True)
+                scene.render.filepath = str(rgb)
+                bpy.ops.render.render(write_still=True)
+                depth = normal = None
+                if bvh is not None:
+                    depth, normal = raycast_depth_normals(bvh, v)
+                w.write_view(v, depth=depth, normal=normal)  # the PNG Blender wrote is checked
+                yield Progress(i + 2, total, "rendering views")
+            record = w.finish(seed=settings.seed, cameras_extra={"source": "blender selection"})
         _update_manifest(out, instance_id, record, {"selection": asdict(settings)}, settings.seed)
-        complete = True
         yield Progress(total, total, f"wrote {final}")
     finally:
         saved.restore()
         if created:
             with contextlib.suppress(Exception):
                 bpy.data.batch_remove(created)
-        if not complete:
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def instance_dir(out: str | Path, class_name: str, instance_name: str) -> Path:

@@ -4,8 +4,13 @@ Every package converts through this module; nothing else re-derives these formul
 The conventions themselves are documented in ``docs/CONVENTIONS.md``.
 
 Frames
-    world   Blender's: right-handed, +Z up, metres.
-    camera  OpenCV: the camera looks along +Z, x right, y down.
+    world      Blender's: right-handed, +Z up, metres.
+    canonical  an object's tight bounding box centred at 0, longest side 1:
+               ``world = canonical * scale + loc`` (:func:`canonical_frame`,
+               :func:`canonical_to_world`, :func:`world_to_canonical`).
+    up axis    a +Y-up world is ``Z_UP_TO_Y_UP @ world``, (x, y, z) -> (x, z, -y)
+               (:func:`up_axis_rotation`).
+    camera     OpenCV: the camera looks along +Z, x right, y down.
     c2w     4x4 camera-to-world matrix in the OpenCV camera convention (the only extrinsic stored).
     Blender ``Object.matrix_world`` of a camera = ``c2w @ diag(1, -1, -1, 1)`` (Blender cameras look
     along -Z with +Y up); the same product converts back.
@@ -141,6 +146,39 @@ def K_to_blender(K: np.ndarray, width: int, height: int, sensor_width: float = 3
     )
 
 
+def K_at_rendered_size(
+    K: np.ndarray, width: float, height: float, sensor_fit: str = "AUTO"
+) -> tuple[np.ndarray, int, int]:
+    """Intrinsics given for a frame of ``width`` x ``height`` pixels that need not be whole (a
+    resolution percentage: ``resolution_x * percentage / 100`` unrounded, as BlenderNeRF writes
+    it) -> ``(K, W, H)`` of the image Blender renders: ``W = int(width)``, ``H = int(height)``
+    pixels (Blender truncates), over the same field of view along the fitted axis.
+
+    Blender fits the sensor to the truncated size: along the fit axis the view spans W (or H)
+    pixels, so focal lengths and the principal point's offset from the centre scale by
+    ``W / width`` for a HORIZONTAL fit and ``H / height`` for a VERTICAL one; the centre is
+    ``(W/2, H/2)``. ``sensor_fit``: "AUTO" resolves as Blender does (HORIZONTAL when
+    ``pixel_aspect_x * W >= pixel_aspect_y * H``, the pixel aspect from fx / fy). Whole sizes
+    return ``K`` unchanged.
+    """
+    K = check_K(K)
+    if sensor_fit not in SENSOR_FITS:
+        raise ConventionError(f"sensor_fit must be one of {SENSOR_FITS}, got {sensor_fit!r}")
+    if not (np.isfinite(width) and np.isfinite(height) and width >= 1 and height >= 1):
+        raise ConventionError(f"image size must be at least 1 x 1 pixels, got {width} x {height}")
+    W, H = int(width), int(height)
+    if (W, H) == (width, height):
+        return K, W, H
+    par = K[0, 0] / K[1, 1]  # = pixel_aspect_y / pixel_aspect_x
+    fit = sensor_fit if sensor_fit != "AUTO" else ("HORIZONTAL" if W >= par * H else "VERTICAL")
+    s = W / width if fit == "HORIZONTAL" else H / height
+    out = np.array(K)
+    out[0, 0], out[1, 1] = K[0, 0] * s, K[1, 1] * s
+    out[0, 2] = W / 2.0 + (K[0, 2] - width / 2.0) * s
+    out[1, 2] = H / 2.0 + (K[1, 2] - height / 2.0) * s
+    return out, W, H
+
+
 def K_from_fov(fov_x_deg: float, width: int, height: int) -> np.ndarray:
     """Centred square-pixel intrinsics with the given horizontal field of view in degrees."""
     fx = width / 2.0 / np.tan(np.deg2rad(fov_x_deg) / 2.0)
@@ -212,6 +250,39 @@ def check_c2w(c2w: Any, tol: float = 1e-4) -> np.ndarray:
     return T
 
 
+def pose_without_scale(T: Any, tol: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+    """Split a camera ``matrix_world`` of a *scaled* camera object into its pose and its scale.
+
+    Blender renders a camera object with a positive scale (uniform or not) exactly as the
+    unscaled one (its view matrix is the normalised ``matrix_world``), but the matrix is no longer
+    rigid. Returns ``(rigid, scale)``: ``T`` with the columns of its 3x3 part normalised (a rigid
+    4x4) and the (3,) column lengths. :class:`ConventionError` for what no scale explains and
+    Blender would not render as a pinhole camera: axes that are not perpendicular (shear, e.g. a
+    non-uniformly scaled, rotated parent), a mirror (det < 0), a zero or non-finite column, a last
+    row other than [0, 0, 0, 1].
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ConventionError(f"matrix must be 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ConventionError("matrix contains NaN or infinite values")
+    if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
+        raise ConventionError(f"last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    scale = np.linalg.norm(T[:3, :3], axis=0)
+    if not np.all(scale > 1e-12):
+        raise ConventionError(f"an axis has length 0 (scale {scale.tolist()})")
+    R = T[:3, :3] / scale
+    shear = np.abs(R.T @ R - np.eye(3)).max()
+    if shear > tol:
+        raise ConventionError(f"the axes are not perpendicular (a sheared matrix; deviation {shear:.3g} > {tol:g})")
+    if np.linalg.det(R) < 0:
+        raise ConventionError("the matrix mirrors (negative scale, det < 0)")
+    out = np.array(T)
+    out[:3, :3] = R
+    out[3] = [0.0, 0.0, 0.0, 1.0]
+    return check_c2w(out, tol), scale
+
+
 def check_K(K: Any) -> np.ndarray:
     """Return ``K`` as a 3x3 float64 array, or raise :class:`ConventionError`."""
     K = np.asarray(K, dtype=np.float64)
@@ -236,6 +307,37 @@ def w2c_from_c2w(c2w: np.ndarray) -> np.ndarray:
     return w2c
 
 
+def similarity(scale: float = 1.0, rotation: Any = None, translation: Any = None) -> np.ndarray:
+    """4x4 similarity ``p -> scale * (R @ p) + t`` (``R`` 3x3 or 4x4 rotation, default I)."""
+    A = np.eye(4)
+    if rotation is not None:
+        A[:3, :3] = np.asarray(rotation, dtype=np.float64)[:3, :3]
+    A[:3, :3] *= float(scale)
+    if translation is not None:
+        A[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return A
+
+
+def transform_pose(c2w: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """The camera ``c2w`` (OpenCV camera-to-world) in the world mapped by the similarity ``A``
+    (``s R`` with s > 0 and R a proper rotation, plus a translation): its axes turn with R and its
+    centre maps through ``A``, so it sees the mapped scene as it saw the original. The result is
+    rigid (scaling the world does not scale a camera); :class:`ConventionError` for an ``A`` that
+    is not a similarity."""
+    A = np.asarray(A, dtype=np.float64)
+    det = np.linalg.det(A[:3, :3])
+    if not det > 0:
+        raise ConventionError("transform_pose: the transform must keep orientation (det > 0)")
+    R = A[:3, :3] / np.cbrt(det)
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.abs(A[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-12:
+        raise ConventionError("transform_pose: the transform must be a rotation, a uniform scale and a translation")
+    c2w = np.asarray(c2w, dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = R @ c2w[:3, :3]
+    out[:3, 3] = A[:3, :3] @ c2w[:3, 3] + A[:3, 3]
+    return out
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
     """OpenCV c2w of a camera at ``eye`` looking at ``target`` with image-up along ``up``.
 
@@ -255,6 +357,79 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     c2w = np.eye(4)
     c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, y, z, eye
     return c2w
+
+
+# ----------------------------------------------------------------------------------------------
+# Frames: canonical object frame <-> world, and the up axis
+
+
+def canonical_frame(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(loc, scale)`` of the canonical frame of ``vertices`` (N, 3): ``loc`` (3,) float64 the
+    centre of their tight bounding box, ``scale`` its longest side, so that
+    ``world_to_canonical(vertices, loc, scale)`` lies in [-0.5, 0.5]^3 with one side of length 1
+    (the Occupancy Networks normalisation). :class:`ConventionError` when there are no vertices,
+    they are not finite, or they all lie in one point (scale 0)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if len(v) == 0 or not np.all(np.isfinite(v)):
+        raise ConventionError("canonical_frame: needs at least one finite vertex")
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    scale = float((hi - lo).max())
+    if not scale > 0:
+        raise ConventionError("canonical_frame: every vertex lies in one point (bounding box of size 0)")
+    return (lo + hi) / 2.0, scale
+
+
+def canonical_to_world(points: np.ndarray, loc: Any, scale: float) -> np.ndarray:
+    """Canonical-frame points (..., 3) -> world: ``world = canonical * scale + loc`` (float64)."""
+    return np.asarray(points, dtype=np.float64) * float(scale) + np.asarray(loc, dtype=np.float64)
+
+
+def world_to_canonical(points: np.ndarray, loc: Any, scale: float) -> np.ndarray:
+    """World points (..., 3) -> canonical frame: ``(world - loc) / scale`` (float64)."""
+    return (np.asarray(points, dtype=np.float64) - np.asarray(loc, dtype=np.float64)) / float(scale)
+
+
+def canonical_to_world_matrix(loc: Any, scale: float) -> np.ndarray:
+    """4x4 similarity of :func:`canonical_to_world` (``p -> p * scale + loc``)."""
+    M = np.eye(4)
+    M[:3, :3] *= float(scale)
+    M[:3, 3] = np.asarray(loc, dtype=np.float64).reshape(3)
+    return M
+
+
+def world_to_canonical_matrix(loc: Any, scale: float) -> np.ndarray:
+    """4x4 similarity of :func:`world_to_canonical` (``p -> (p - loc) / scale``)."""
+    M = np.eye(4) / float(scale)
+    M[3, 3] = 1.0
+    M[:3, 3] = -np.asarray(loc, dtype=np.float64).reshape(3) / float(scale)
+    return M
+
+
+#: The proper rotation taking the project's +Z-up world to a +Y-up one: (x, y, z) -> (x, z, -y).
+#: It is the axis change Blender's glTF/OBJ exporters apply for "+Y up, -Z forward" (and its
+#: transpose what Blender's glTF importer applies to bring +Y-up files to +Z up). det = +1.
+Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+#: Up axes a file may have: ``"z"`` (ours, Blender's), ``"y"`` (ShapeNet, glTF, ...).
+UP_AXES = ("z", "y")
+
+
+def up_axis_rotation(up_axis: str) -> np.ndarray:
+    """4x4 rigid transform from the project's +Z-up world to a world with ``up_axis`` up: the
+    identity for ``"z"``, :data:`Z_UP_TO_Y_UP` for ``"y"``. Its transpose goes back."""
+    if up_axis not in UP_AXES:
+        raise ValueError(f"up_axis must be one of {UP_AXES}, got {up_axis!r}")
+    T = np.eye(4)
+    if up_axis == "y":
+        T[:3, :3] = Z_UP_TO_Y_UP
+    return T
+
+
+def up_axis_of(rotation: np.ndarray, tol: float = 1e-9) -> str | None:
+    """The ``up_axis`` whose :func:`up_axis_rotation` has the rotation part of ``rotation`` (3x3
+    or 4x4), else None."""
+    R = np.asarray(rotation, dtype=np.float64)[:3, :3]
+    return next((a for a in UP_AXES if np.abs(R - up_axis_rotation(a)[:3, :3]).max() <= tol), None)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -15,8 +15,11 @@ starts with the offending file. Writers never leave a half-written instance: an 
 a temporary sibling directory and renamed into place (:func:`atomic_instance_dir`), and every
 single file is written to a temporary name and renamed (:func:`atomic_write_bytes`).
 
-Imports numpy and the standard library only (trimesh, OpenEXR and Pillow are imported lazily by the
-functions that need them), so the Blender add-on can use it.
+Imports numpy and the standard library only, so the Blender add-on can use it: every writer encodes
+with :mod:`datagen.encode` (numpy + zlib), and the readers that need trimesh, OpenEXR or Pillow
+import them when called. The optional files and where ``loc``/``scale`` come from
+(:meth:`Instance.frame`): ``docs/DATASET_FORMAT.md``. The one writer of whole instances is
+:class:`datagen.writers.InstanceWriter`.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from . import conventions as cv
+from .encode import exr_bytes, ply_bytes, png_bytes
 
 FORMAT_VERSION = 1
 SUPPORTED_FORMAT_VERSIONS = (1,)
@@ -277,6 +281,23 @@ def read_json(path: str | os.PathLike[str]) -> Any:
         raise DatasetError(path, f"not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
 
 
+def check_conventions(doc: dict[str, Any], path: Path) -> dict[str, Any]:
+    """``doc["conventions"]``, refused (:class:`DatasetError` naming ``path``) when it is missing
+    or any entry of :data:`datagen.conventions.CONVENTIONS` differs: a file that does not say it
+    follows our frames, cameras, depth and normals cannot be read as if it did."""
+    conv = doc.get("conventions")
+    if conv is None:
+        raise DatasetError(
+            path, "missing key 'conventions' (the block every file of the format carries, docs/CONVENTIONS.md)"
+        )
+    if not isinstance(conv, dict):
+        raise DatasetError(path, f"'conventions' must be dict, got {type(conv).__name__}")
+    for key, value in cv.CONVENTIONS.items():
+        if conv.get(key) != value:
+            raise DatasetError(path, f"conventions[{key!r}] is {conv.get(key)!r}, this reader expects {value!r}")
+    return conv
+
+
 def _require(obj: Any, key: str, kind: type | tuple[type, ...], path: Path, where: str = "") -> Any:
     if not isinstance(obj, dict) or key not in obj:
         raise DatasetError(path, f"missing key {where}{key!r}")
@@ -349,6 +370,7 @@ def parse_cameras(doc: Any, path: Path) -> list[View]:
         raise DatasetError(
             path, f"format_version {version} is not supported (this reader knows {SUPPORTED_FORMAT_VERSIONS})"
         )
+    check_conventions(doc, path)
     raw = _require(doc, "views", list, path)
     views = []
     for i, v in enumerate(raw):
@@ -521,8 +543,59 @@ def read_pointcloud(path: str | os.PathLike[str]) -> PointCloud:
     return PointCloud(pts, nrm, *_loc_scale(path, z))
 
 
+def _read_loc_scale(path: Path) -> tuple[np.ndarray, float]:
+    """Just ``loc``/``scale`` of an npz (its other arrays are not decompressed)."""
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in ("loc", "scale") if k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, ValueError (pickled objects), OSError, ...
+        raise DatasetError(path, f"not a readable .npz file ({e})") from None
+    return _loc_scale(path, arrays)
+
+
+#: Where an instance's canonical frame is stored, in the order readers look.
+FRAME_FILES = (POINTCLOUD, POINTS)
+
+
+def read_frame(root: str | os.PathLike[str]) -> tuple[np.ndarray, float]:
+    """``(loc (3,) float64, scale)`` with ``world = canonical * scale + loc`` of the instance
+    folder ``root``, from whichever of pointcloud.npz and points.npz exists, pointcloud.npz first
+    (:data:`FRAME_FILES`). When both exist they must agree; neither is a :class:`DatasetError`
+    naming the folder. (:meth:`Instance.frame`; the add-on's importer calls it on a folder.)"""
+    root = Path(root)
+    found = []
+    for name in FRAME_FILES:
+        path = resolve_inside(root, name, root / name, "file")
+        if path.is_file():
+            loc, scale = _read_loc_scale(path)
+            found.append((path, np.asarray(loc, dtype=np.float64), float(scale)))
+    if not found:
+        raise DatasetError(
+            root,
+            f"neither {POINTCLOUD} nor {POINTS} is there: nothing says where the canonical frame "
+            "(mesh.ply, the point files) lies in the world (loc/scale)",
+        )
+    (first, loc, scale), *others = found
+    for other, loc2, scale2 in others:
+        if not (np.allclose(loc, loc2, rtol=1e-6, atol=1e-6 * scale) and abs(scale - scale2) <= 1e-6 * scale):
+            raise DatasetError(
+                other,
+                f"loc {loc2.tolist()} / scale {scale2:.9g} disagree with {first.name}'s "
+                f"loc {loc.tolist()} / scale {scale:.9g}",
+            )
+    return loc, scale
+
+
+def write_mesh(path: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray) -> None:
+    """``mesh.ply``: a triangle mesh as binary PLY (float32 vertices; :func:`datagen.encode.ply_bytes`),
+    atomically. An instance's mesh is in its canonical frame."""
+    atomic_write_bytes(path, ply_bytes(vertices, faces))
+
+
 # ----------------------------------------------------------------------------------------------
-# Images (lazy imports: Pillow for PNG, OpenEXR for float images)
+# Images (numpy encoders from datagen.encode; lazy imports for reading: Pillow, OpenEXR)
 
 
 def read_rgba(path: str | os.PathLike[str]) -> np.ndarray:
@@ -549,24 +622,24 @@ def composite(rgba: np.ndarray, background: tuple[float, float, float] = (1.0, 1
     return rgb * a + np.asarray(background, np.float32) * (1.0 - a)
 
 
-def write_exr(path: str | os.PathLike[str], channels: dict[str, np.ndarray]) -> None:
-    """Write float32 channels (each (H, W)) to a single-part scanline EXR, ZIP-compressed, atomically."""
-    import OpenEXR
+def write_exr(path: str | os.PathLike[str], channels: dict[str, np.ndarray], compression: str = "zip") -> None:
+    """Write float32 channels (each (H, W)) to a single-part scanline EXR, ZIP-compressed by
+    default, atomically (numpy encoder :func:`datagen.encode.exr_bytes`: Blender's Python writes
+    it too)."""
+    atomic_write_bytes(path, exr_bytes(channels, compression))
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    chans = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}
-    fd, tmp = make_temp_file(path.parent, suffix=".exr")
-    os.close(fd)
-    try:
-        with OpenEXR.File(header, chans) as f:
-            f.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+
+def write_png(path: str | os.PathLike[str], image: np.ndarray) -> None:
+    """Write an 8-bit (or 16-bit grey) PNG atomically (:func:`datagen.encode.png_bytes`)."""
+    atomic_write_bytes(path, png_bytes(image))
+
+
+def write_rgba(path: str | os.PathLike[str], rgba: np.ndarray) -> None:
+    """A view's image: (H, W, 4) uint8 sRGB with straight alpha, as an RGBA PNG."""
+    rgba = np.asarray(rgba)
+    if rgba.ndim != 3 or rgba.shape[2] != 4 or rgba.dtype != np.uint8:
+        raise ValueError(f"an rgb view image is (H, W, 4) uint8, got {rgba.shape} {rgba.dtype}")
+    write_png(path, rgba)
 
 
 def read_exr(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -585,6 +658,9 @@ def read_exr(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
 
 def write_depth(path: str | os.PathLike[str], depth: np.ndarray) -> None:
     """Planar depth (H, W) float32 metres, 0 = background, as channel ``Z``."""
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth is (H, W), got {depth.shape}")
     write_exr(path, {"Z": depth})
 
 
@@ -597,6 +673,9 @@ def read_depth(path: str | os.PathLike[str]) -> np.ndarray:
 
 def write_normal(path: str | os.PathLike[str], normal: np.ndarray) -> None:
     """World-frame unit normals (H, W, 3) float32, 0 = background, as channels X, Y, Z."""
+    normal = np.asarray(normal)
+    if normal.ndim != 3 or normal.shape[2] != 3:
+        raise ValueError(f"normals are (H, W, 3), got {normal.shape}")
     write_exr(path, {"X": normal[..., 0], "Y": normal[..., 1], "Z": normal[..., 2]})
 
 
@@ -650,10 +729,7 @@ def validate_manifest(doc: Any, path: Path) -> dict[str, Any]:
     _require(doc, "generator", dict, path)
     _require(doc, "seed", int, path)
     _require(doc, "settings", dict, path)
-    conv = _require(doc, "conventions", dict, path)
-    for key, value in cv.CONVENTIONS.items():
-        if conv.get(key) != value:
-            raise DatasetError(path, f"conventions[{key!r}] is {conv.get(key)!r}, this reader expects {value!r}")
+    check_conventions(doc, path)
     _require(doc, "classes", list, path)
     instances = _require(doc, "instances", dict, path)
     for iid, rec in instances.items():
@@ -722,6 +798,16 @@ class Instance:
 
     def load_pointcloud(self) -> PointCloud:
         return read_pointcloud(self.path(POINTCLOUD))
+
+    def has(self, relative: str) -> bool:
+        """Whether the instance has the (optional) file ``relative``, e.g. :data:`POINTS`."""
+        return self.path(relative).is_file()
+
+    def frame(self) -> tuple[np.ndarray, float]:
+        """``(loc (3,) float64, scale)`` of the canonical frame, ``world = canonical * scale +
+        loc``: from pointcloud.npz, else points.npz (a "render selection" instance has no
+        points.npz); both present must agree. :class:`DatasetError` when neither exists."""
+        return read_frame(self.root)
 
     def _view_file(self, i: int, key: str) -> Path:
         rel = getattr(self.views()[i], key)

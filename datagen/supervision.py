@@ -24,6 +24,8 @@ import igl
 import numpy as np
 import trimesh
 
+from .surface import sample_surface as sample_mesh_surface
+
 #: Query points are labelled in chunks of this many, to bound the memory of the winding number.
 CHUNK = 1_000_000
 #: libigl accuracy scales (Barnes-Hut beta) of the two winding-number passes, and the band around
@@ -64,9 +66,9 @@ def sample_surface(
 
     Returns ``(points, normals)``, both float32 (n, 3), in the mesh's frame; normals are unit
     length and point outward for a mesh of positive volume (all meshes of ``datagen.shapes``).
+    The sampler is :func:`datagen.surface.sample_surface` (numpy only, the add-on's too).
     """
-    points, face_index = trimesh.sample.sample_surface(mesh, n, seed=_rng(rng))
-    normals = np.asarray(mesh.face_normals)[face_index]
+    points, normals, _ = sample_mesh_surface(mesh.vertices, mesh.faces, n, _rng(rng))
     return points.astype(np.float32), normals.astype(np.float32)
 
 
@@ -79,7 +81,7 @@ def sample_near_surface_points(
     concentrate labels where the occupancy changes, which uniform samples hit rarely.
     """
     g = _rng(rng)
-    points, _ = trimesh.sample.sample_surface(mesh, n, seed=g)
+    points, _, _ = sample_mesh_surface(mesh.vertices, mesh.faces, n, g)
     return (points + g.normal(0.0, sigma, size=points.shape)).astype(np.float32)
 
 

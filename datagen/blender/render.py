@@ -33,8 +33,6 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import io
-import json
 import os
 import shutil
 import time
@@ -50,9 +48,11 @@ from mathutils import Matrix
 from .. import conventions as cv
 from .. import dataset as ds
 from ..cameras import intrinsics, sample_cameras
-from ..pipeline import RENDER_SCRATCH_PREFIX, make_owned_dir, scratch_base, sweep_dead_owned_dirs
+from ..encode import png_bytes as encode_png
 from ..provenance import versions
+from ..scratch import RENDER_SCRATCH_PREFIX, make_owned_dir, scratch_base, sweep_dead_owned_dirs
 from ..settings import RenderSettings
+from ..writers import InstanceWriter
 from . import scene as sc
 from .camera import new_camera, set_camera_K_c2w
 from .materials import material_from_params, resolve_texture
@@ -85,7 +85,7 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 # ----------------------------------------------------------------------------------------------
 # Scratch folders: Cycles writes each pass to a file, which is read back and deleted at once. The
-# folder is ``ns-render-<pid>-*`` in /dev/shm (see datagen.pipeline.scratch_base); it goes when
+# folder is ``ns-render-<pid>-*`` in /dev/shm (see datagen.scratch.scratch_base); it goes when
 # its renderer closes or the process exits, and a killed process's is removed by the next
 # renderer (or render run, or the coordinator that started the worker).
 
@@ -193,12 +193,8 @@ def clean_normal(normal: np.ndarray, foreground: np.ndarray) -> np.ndarray:
 
 
 def png_bytes(rgba8: np.ndarray) -> bytes:
-    """(H, W, 4) uint8 -> PNG file bytes (deterministic for the same pixels)."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(rgba8), "RGBA").save(buf, format="PNG", compress_level=6)
-    return buf.getvalue()
+    """(H, W, 4) uint8 -> PNG file bytes (:func:`datagen.encode.png_bytes`; deterministic)."""
+    return encode_png(rgba8)
 
 
 def view_near_far(bounds: np.ndarray, c2w: np.ndarray, scale: float) -> tuple[float, float]:
@@ -270,14 +266,6 @@ class Shape:
     face_part: np.ndarray | None = None
 
 
-def _similarity_from(loc: np.ndarray, scale: float) -> np.ndarray:
-    """4x4 matrix of p -> (p - loc) / scale."""
-    M = np.eye(4) / scale
-    M[3, 3] = 1.0
-    M[:3, 3] = -np.asarray(loc, dtype=np.float64) / scale
-    return M
-
-
 def room_face_parts(mesh: Any, records: list[dict[str, Any]], tol: float = 1e-6) -> np.ndarray:
     """Which part each face of a room's union ``mesh`` (metres) comes from: 0 floor, 1 wall,
     2 + k the k-th placed object (``records[k]["mesh"]``, as :func:`generate_room` returns them).
@@ -336,10 +324,9 @@ def build_shape(class_name: str, seed: int, mesh: Any = None, params: dict[str, 
         params.setdefault("material", dict(DEFAULT_MATERIAL))
         return Shape(world, world, np.zeros(3), 1.0, params, False, [Part("object", params["material"])])
 
-    lo, hi = world.bounds
-    loc, scale = (lo + hi) / 2.0, float((hi - lo).max())
-    canonical = trimesh.Trimesh((world.vertices - loc) / scale, world.faces.copy(), process=False)
-    room_space = _similarity_from(loc, scale)
+    loc, scale = cv.canonical_frame(world.vertices)
+    canonical = trimesh.Trimesh(cv.world_to_canonical(world.vertices, loc, scale), world.faces.copy(), process=False)
+    room_space = cv.world_to_canonical_matrix(loc, scale)
     if "floor_material" not in params:  # a plain metric mesh rendered as a room: one material
         params.setdefault("material", dict(DEFAULT_MATERIAL))
         return Shape(world, canonical, loc, scale, params, True, [Part("room", params["material"], room_space)])
@@ -487,9 +474,11 @@ class Renderer:
         called after each view.
 
         Writes params.json, mesh.ply, cameras.json, points.npz, pointcloud.npz, rgb/, depth/,
-        normal/. Returns ``{"seed", "status": "complete", "views", "sha256": {relative path:
-        hex digest} (non-image files), "timings": {"build", "render", "supervision", "write"}
-        (seconds; "convert" is EXR reading and PNG/EXR encoding, included in "write")}``.
+        normal/ through :class:`datagen.writers.InstanceWriter` (the add-on's selection renderer
+        writes through it too). Returns its record ``{"seed", "status": "complete", "views",
+        "sha256": {relative path: hex digest} (every file)}`` plus ``"timings": {"build",
+        "render", "supervision", "write"}`` (seconds; EXR reading and PNG/EXR encoding count as
+        "write").
         """
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -507,9 +496,7 @@ class Renderer:
         cycles_seeds = _rng(seed, STREAM_CYCLES).integers(0, 2**31 - 1, len(poses))
         timings["build"] = time.perf_counter() - t
 
-        for sub in ("rgb", "depth", "normal"):
-            (out / sub).mkdir(exist_ok=True)
-        views: list[ds.View] = []
+        writer = InstanceWriter(out)
         bounds = shape.world_mesh.bounds
         for i, c2w in enumerate(poses):
             image, gt, dt = self.render_view(c2w, int(cycles_seeds[i]))
@@ -517,14 +504,11 @@ class Renderer:
             t = time.perf_counter()
             src = gt if gt is not None else image
             depth = clean_depth(src.depth)
-            normal = clean_normal(src.normal, depth > 0)
-            name = f"{i:06d}"
-            rel = {"rgb": f"rgb/{name}.png", "depth": f"depth/{name}.exr", "normal": f"normal/{name}.exr"}
-            ds.atomic_write_bytes(out / rel["rgb"], png_bytes(rgba_to_srgb8(image.rgba)))
-            ds.write_depth(out / rel["depth"], depth)
-            ds.write_normal(out / rel["normal"], normal)
             near, far = view_near_far(bounds, c2w, shape.scale)
-            views.append(ds.View(K=K, c2w=c2w, width=W, height=H, near=near, far=far, **rel))
+            writer.write_view(
+                writer.view(i, K, c2w, W, H, near, far),
+                rgba=rgba_to_srgb8(image.rgba), depth=depth, normal=clean_normal(src.normal, depth > 0),
+            )
             timings["write"] += time.perf_counter() - t
             if progress is not None:
                 progress(i + 1, len(poses))
@@ -559,21 +543,13 @@ class Renderer:
                 },
             }
         )
-        ds.atomic_write_bytes(out / ds.PARAMS, (json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
-        ds.atomic_write_bytes(out / ds.MESH, shape.canonical_mesh.export(file_type="ply", encoding="binary"))
-        ds.write_cameras(out / ds.CAMERAS, views)
-        ds.write_points(out / ds.POINTS, points)
-        ds.write_pointcloud(out / ds.POINTCLOUD, pointcloud)
+        writer.write_params(doc)
+        writer.write_mesh(shape.canonical_mesh.vertices, shape.canonical_mesh.faces)
+        writer.write_points(points)
+        writer.write_pointcloud(pointcloud)
+        record = writer.finish(seed=seed)
         timings["write"] += time.perf_counter() - t
-
-        files = (ds.PARAMS, ds.MESH, ds.CAMERAS, ds.POINTS, ds.POINTCLOUD)
-        return {
-            "seed": seed,
-            "status": "complete",
-            "views": len(views),
-            "sha256": {f: ds.sha256_file(out / f) for f in files},
-            "timings": timings,
-        }
+        return {**record, "timings": timings}
 
     def close(self) -> None:
         """Remove everything this renderer created (instance data, camera, world, scene) and its

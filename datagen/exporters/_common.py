@@ -1,24 +1,24 @@
 """Pieces every exporter shares: instance selection, the up-axis rotation, image encoding.
 
 Nothing here knows a target format; the format modules (``nerf``, ``srn``, ``onet``, ``idr``) do.
-Imports numpy and the standard library at module level; Pillow lazily, as :mod:`..dataset` does.
+Imports numpy and the standard library at module level; PNGs are encoded with
+:func:`datagen.encode.png_bytes` (the project's one PNG encoder), Pillow is imported lazily where an
+image is read or resampled.
 """
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
+from .. import conventions as cv
 from ..dataset import SPLITS, Dataset, Instance, View, composite
+from ..encode import png_bytes as encode_png
 
-#: The proper rotation taking the project's +Z-up world to a +Y-up one: (x, y, z) -> (x, z, -y).
-#: It is the axis change Blender's glTF/OBJ exporters apply for "+Y up, -Z forward", so a shape
-#: exported here lines up with the same shape exported from Blender. det = +1 (no mirroring).
-Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-
-UP_AXES = ("z", "y")
+#: The up-axis rotation and its names live in :mod:`datagen.conventions` (re-exported here).
+Z_UP_TO_Y_UP = cv.Z_UP_TO_Y_UP
+UP_AXES = cv.UP_AXES
 
 
 class ExportError(ValueError):
@@ -28,13 +28,9 @@ class ExportError(ValueError):
 
 def up_axis_rotation(up_axis: str) -> np.ndarray:
     """4x4 rigid transform applied to the world (cameras, points, normals, meshes) on export:
-    identity for ``"z"`` (the project's frame), :data:`Z_UP_TO_Y_UP` for ``"y"``."""
-    if up_axis not in UP_AXES:
-        raise ValueError(f"up_axis must be one of {UP_AXES}, got {up_axis!r}")
-    T = np.eye(4)
-    if up_axis == "y":
-        T[:3, :3] = Z_UP_TO_Y_UP
-    return T
+    :func:`datagen.conventions.up_axis_rotation` (identity for ``"z"``, :data:`Z_UP_TO_Y_UP` for
+    ``"y"``)."""
+    return cv.up_axis_rotation(up_axis)
 
 
 def rotated_c2w(view: View, rotation: np.ndarray) -> np.ndarray:
@@ -127,19 +123,10 @@ def shared_camera(views: list[View]) -> tuple[np.ndarray, int, int] | None:
     return K0, W0, H0
 
 
-def canonical_to_world(inst: Instance) -> tuple[np.ndarray, float]:
-    """``(loc (3,), scale)`` with ``world = canonical * scale + loc`` (from ``pointcloud.npz``)."""
-    pc = inst.load_pointcloud()
-    return np.asarray(pc.loc, dtype=np.float64).reshape(3), float(pc.scale)
-
-
 def png_bytes(array: np.ndarray) -> bytes:
-    """Encode (H, W) uint8/uint16, (H, W, 3) or (H, W, 4) uint8 as PNG (16-bit grey for uint16)."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(array)).save(buf, format="PNG")
-    return buf.getvalue()
+    """Encode (H, W) uint8/uint16, (H, W, 3) or (H, W, 4) uint8 as PNG (16-bit grey for uint16),
+    with the project's one PNG encoder (:func:`datagen.encode.png_bytes`)."""
+    return encode_png(array)
 
 
 def write_file(path: Path, data: bytes) -> None:

@@ -34,7 +34,6 @@ from .. import conventions as cv
 from ..dataset import Dataset
 from ._common import (
     ExportError,
-    canonical_to_world,
     check_background,
     composited_rgb,
     png_bytes,
@@ -86,8 +85,8 @@ def write(
             raise ExportError(f"{inst.id}: has no views")
         if len({(v.width, v.height) for v in views}) != 1:
             raise ExportError(f"{inst.id}: IDR needs every image at one resolution (img_res)")
-        loc, scale = canonical_to_world(inst)
-        verts = np.asarray(inst.load_mesh().vertices, dtype=np.float64) * scale + loc
+        loc, scale = inst.frame()
+        verts = cv.canonical_to_world(inst.load_mesh().vertices, loc, scale)
         verts = verts @ R[:3, :3].T + R[:3, 3]
         centre = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
         radius = float(np.linalg.norm(verts - centre, axis=1).max()) * sphere_margin

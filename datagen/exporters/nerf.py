@@ -37,7 +37,8 @@ Two things the original NeRF code assumes that our data need not satisfy, handle
   at depths of about 1 to 2.6 m (92 % of foreground pixels would be clipped). ``depth_range``
   scales each scene about the world origin so every foreground depth falls inside (2, 6) by
   default for the synthetic flavour; the scale is recorded as ``neural_scenes.scene_scale`` in
-  every transforms file and in the export's sidecar, and our importer divides it out.
+  every transforms file (with ``neural_scenes.up_axis``, the rotation applied) and in the
+  export's sidecar, and our importer divides it out (and turns the up axis back).
 """
 
 from __future__ import annotations
@@ -192,8 +193,8 @@ def write(
     about the world origin, so that every foreground depth lies inside it
     (:func:`._common.depth_range_scale`); "default" is :data:`NERF_SYNTHETIC_DEPTH_RANGE` for
     "synthetic" (the planes the original training scripts hard-code) and None (no scaling) for
-    "nerfstudio". The scale is recorded per scene as ``neural_scenes.scene_scale``: export world =
-    scene_scale * (up-axis rotation @ dataset world).
+    "nerfstudio". The scale is recorded per scene as ``neural_scenes.scene_scale`` and the up axis
+    as ``neural_scenes.up_axis``: export world = scene_scale * (up-axis rotation @ dataset world).
     """
     if flavour not in FLAVOURS:
         raise ValueError(f"flavour must be one of {FLAVOURS}, got {flavour!r}")
@@ -203,6 +204,9 @@ def write(
         depth_range = NERF_SYNTHETIC_DEPTH_RANGE if flavour == "synthetic" else None
     if background is not None:
         background = check_background(background)
+    up_axis = cv.up_axis_of(rotation)
+    if up_axis is None:
+        raise ValueError("rotation must be an up-axis rotation (datagen.conventions.up_axis_rotation)")
     exported = []
     scales: dict[str, float] = {}
     for inst in selected_instances(ds, split):
@@ -219,6 +223,7 @@ def write(
             "instance": inst.id,
             "camera": "opengl c2w (transform_matrix)",
             "scene_scale": scale,
+            "up_axis": up_axis,
             "world": "scene_scale * (up-axis rotation @ dataset world), about the origin",
             "depth_range": list(depth_range) if depth_range else None,
             "foreground_depth": [seen[0] * scale, seen[1] * scale] if seen else None,

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from ..dataset import SPLITS, Dataset
+from ..encode import ply_bytes
 from ._common import selected_instances, split_lists, up_axis_rotation, write_file
 
 
@@ -98,11 +99,10 @@ def write(
             ),
         )
         if mesh:
-            m = inst.load_mesh().copy()
-            T = np.eye(4)
-            T[:3, :3] = R
-            m.apply_transform(T)  # a proper rotation: winding, hence outward normals, is kept
-            write_file(root / "mesh.ply", m.export(file_type="ply"))
+            m = inst.load_mesh()
+            # A proper rotation: the winding, hence the outward normals, is kept.
+            verts = np.asarray(m.vertices, dtype=np.float64) @ R.T
+            write_file(root / "mesh.ply", ply_bytes(verts, np.asarray(m.faces)))
 
     exported = {i.id for i in instances}
     classes = sorted({i.class_name for i in instances})

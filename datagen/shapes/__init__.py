@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from .. import conventions as cv
 from . import airplane, bottle, car, chair, lamp, mug, sofa, table
 from .primitives import Manifold, ShapeBuildError, to_trimesh
 from .sampling import sample_material
@@ -74,18 +75,15 @@ def bounding_normalisation(vertices: np.ndarray) -> tuple[np.ndarray, float]:
     """``(loc, scale)`` of the tight bounding box of ``vertices`` (N, 3).
 
     ``loc`` (3,) is the box centre and ``scale`` its longest side, so that
-    ``canonical = (vertices - loc) / scale`` lies in [-0.5, 0.5]^3 with one side of length 1.
+    ``canonical = (vertices - loc) / scale`` lies in [-0.5, 0.5]^3 with one side of length 1
+    (:func:`datagen.conventions.canonical_frame`).
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    return (lo + hi) / 2.0, float((hi - lo).max())
+    return cv.canonical_frame(vertices)
 
 
 def to_canonical(mesh: trimesh.Trimesh, loc: Any, scale: float) -> trimesh.Trimesh:
     """``mesh`` mapped by ``(v - loc) / scale`` (faces unchanged, no processing)."""
-    verts = (
-        np.asarray(mesh.vertices, dtype=np.float64) - np.asarray(loc, dtype=np.float64)
-    ) / scale
+    verts = cv.world_to_canonical(mesh.vertices, loc, scale)
     return trimesh.Trimesh(verts, np.asarray(mesh.faces).copy(), process=False)
 
 

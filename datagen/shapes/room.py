@@ -39,6 +39,7 @@ import manifold3d as m3d
 import numpy as np
 import trimesh
 
+from .. import conventions as cv
 from . import primitives as g
 from .sampling import ParamSampler, sample_material
 
@@ -136,7 +137,7 @@ def generate_room(seed: int) -> tuple[dict[str, Any], trimesh.Trimesh, list[dict
         obj_seed = int(rng.integers(0, 2**31 - 1))
         inst, canonical = generate(cls, obj_seed)
         loc, scale = np.asarray(inst["loc"]), float(inst["scale"])
-        metric = np.asarray(canonical.vertices) * scale + loc
+        metric = cv.canonical_to_world(canonical.vertices, loc, scale)
         hull_local = _footprint(metric[:, :2])
         for _try in range(POSE_TRIES):
             if s.flag(0.5):

@@ -8,6 +8,8 @@ Tests drive the *installed* copy (``bl_ext.user_default.neural_scenes``), as a u
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -44,8 +46,8 @@ def installed(extension_zip: Path):
     Disabling matters beyond tidiness: with bpy 4.5 a class still registered when the
     interpreter exits made the process hang after Blender's shutdown.
     """
-    bpy = pytest.importorskip("bpy")
     import addon_utils
+    import bpy  # the Blender-side suite always has bpy: without it, it must fail
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     result = bpy.ops.extensions.package_install_files(
@@ -185,6 +187,86 @@ def helpers():
         pass
 
     h = H()
-    for f in (write_mesh, write_png, random_views, make_bundle, scene_fingerprint):
+    for f in (write_mesh, write_png, random_views, make_bundle, scene_fingerprint, train_tiny_onet, torch_python):
         setattr(h, f.__name__, staticmethod(f))
     return h
+
+
+# ----------------------------------------------------------------------------------------------
+# The real core: a tiny ONet trained by ``python -m core train`` (no stand-in anywhere)
+
+
+def torch_python() -> str:
+    """A Python with torch for ``python -m core``: this one, or (bpy 5.0's venv has no torch)
+    the one ``NS_TORCH_PYTHON`` names, as a user points "Python for core" at a torch env."""
+    if importlib.util.find_spec("torch") is not None:
+        return sys.executable
+    named = os.environ.get("NS_TORCH_PYTHON")
+    if not named:
+        pytest.fail("no torch here: set NS_TORCH_PYTHON to a Python with torch (scripts/test.sh does)")
+    return named
+
+
+#: A CPU-second ONet: 2 iterations, tiny networks, an 8^3 extraction grid.
+TINY_ONET = [
+    "--iterations", "2", "--validate-every", "2", "--checkpoint-every", "2", "--val-points", "500",
+    "--no-progress-bar", "--batch-size", "1", "--model.c-dim", "16", "--model.encoder-hidden", "16",
+    "--model.decoder-hidden", "16", "--data.n-points", "256", "--data.n-inputs", "128",
+    "--extraction.resolution0", "8", "--extraction.upsampling-steps", "1",
+]  # fmt: skip
+
+
+def train_tiny_onet(dataset: Path, out: Path, timeout: float = 300) -> Path:
+    """Train :data:`TINY_ONET` on ``dataset`` with the real ``python -m core train onet``; returns
+    its checkpoint.pt."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    train = subprocess.run(
+        [torch_python(), "-m", "core", "train", "onet", "--dataset", str(dataset), "--out", str(out), *TINY_ONET],
+        capture_output=True, text=True, timeout=timeout, env=env,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stderr[-2000:]
+    return out / "checkpoint.pt"
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory) -> dict[str, Path]:
+    """A two-instance dataset of spheres (written with datagen's writers; two cameras each, no
+    images) and a 2-iteration ONet trained on it by the real ``python -m core train``."""
+    from datagen import conventions as cv
+    from datagen import dataset as ds
+
+    root = tmp_path_factory.mktemp("tiny")
+    dataset = root / "ds"
+    rng = np.random.default_rng(0)
+    ids = ["sphere/000000", "sphere/000001"]
+    manifest = ds.new_manifest(seed=0, settings={}, classes=["sphere"], generator_version="tests", blender_version=None)
+    K = cv.K_from_fov(40, 32, 32)
+    views = [ds.View(K=K, c2w=cv.look_at(eye, np.zeros(3)), width=32, height=32, near=1.5, far=3.5)
+             for eye in ([2.0, -1.5, 1.0], [-1.0, 2.5, 0.5])]  # fmt: skip
+    for iid in ids:
+        inst = dataset / iid
+        pts = rng.uniform(-0.55, 0.55, (2048, 3)).astype(np.float32)
+        ds.write_points(inst / ds.POINTS, ds.Points(pts, np.linalg.norm(pts, axis=1) < 0.4, np.zeros(3, np.float32), 1.0))
+        n = rng.normal(size=(2048, 3))
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        ds.write_pointcloud(inst / ds.POINTCLOUD, ds.PointCloud((0.4 * n).astype(np.float32), n.astype(np.float32), np.zeros(3, np.float32), 1.0))
+        ds.write_cameras(inst / ds.CAMERAS, views)
+        ds.atomic_write_json(inst / ds.PARAMS, {})
+        manifest["instances"][iid] = {"seed": 0, "status": "complete"}
+    ds.atomic_write_json(dataset / ds.MANIFEST, manifest)
+    ds.write_splits(dataset, {"train": ids[:1], "val": ids[1:], "test": ids[1:]})
+    run = root / "run"
+    return {"dataset": dataset, "checkpoint": train_tiny_onet(dataset, run), "instance": Path(ids[1]), "views": views}
+
+
+@pytest.fixture
+def real_core(addon_prefs, tiny_model, tmp_path: Path) -> dict:
+    """The add-on configured for the real ``python -m core`` (the checkout on its PYTHONPATH) and
+    the operator arguments that reconstruct ``sphere/000001`` of the tiny dataset."""
+    addon_prefs.core_python_path = torch_python()
+    addon_prefs.project_root = str(ROOT)
+    addon_prefs.log_dir = str(tmp_path / "logs")
+    args = {"checkpoint": str(tiny_model["checkpoint"]), "dataset": str(tiny_model["dataset"]),
+            "instance": str(tiny_model["instance"]), "device": "cpu", "mode": "WAIT", "timeout": 240}  # fmt: skip
+    return {"args": args, "logs": tmp_path / "logs", "dataset": tiny_model["dataset"],
+            "checkpoint": tiny_model["checkpoint"], "views": tiny_model["views"]}  # fmt: skip

@@ -1,6 +1,8 @@
-"""Background work through the operators: start, poll and cancel a job (the process group is
-gone afterwards), reconstruct-then-import with a stand-in for ``python -m core``, a real
-``python -m datagen render`` of a tiny dataset, and rendering the selection into a dataset."""
+"""Background work through the operators, with the real ``python -m core`` and ``python -m
+datagen``: reconstruct-then-import, a failing core's error as the report, reconstructing the
+*selection* end to end (render it, reconstruct it, import the bundle with its cameras, the
+temporary dataset gone afterwards), rendering the selection into a dataset (under the manifest
+lock), and start / poll / cancel of a job whose process tree must vanish."""
 
 from __future__ import annotations
 
@@ -9,71 +11,54 @@ import json
 import os
 import stat
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
+import bpy
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
+from datagen import conventions as cv
+from datagen.bundle import read_bundle
+from datagen.dataset import MANIFEST, Dataset, read_depth, read_json, read_rgba
+from datagen.manifest import MANIFEST_LOCK, FileLock
 
-from datagen import conventions as cv  # noqa: E402
-from datagen.dataset import Dataset, read_depth, read_rgba  # noqa: E402
-
-FAKE_CORE = r'''
+# A child that starts a grandchild and sleeps, printing one progress line: what cancelling a job
+# must clean up (its whole process group). The real core never forks, so this one test keeps a
+# stand-in; every test of what core does runs the real one.
+PROCESS_TREE = r'''
 import json, os, subprocess, sys, time
 from pathlib import Path
 args = sys.argv[1:]
-state = Path(os.environ["FAKE_CORE_STATE"])
+state = Path(os.environ["NS_TEST_STATE"])
 state.mkdir(parents=True, exist_ok=True)
 (state / "argv.json").write_text(json.dumps({"argv": args, "pythonpath": os.environ.get("PYTHONPATH", ""),
                                              "protocol": os.environ.get("NS_PROGRESS_PROTOCOL")}))
-mode = os.environ["FAKE_CORE_MODE"]
-opt = {args[i]: args[i + 1] for i in range(3, len(args) - 1) if args[i].startswith("--") and not args[i + 1].startswith("--")}
-if mode == "sleep":
-    g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
-    (state / "pids").write_text(f"{os.getpid()} {g.pid}")
-    print("NS_PROGRESS 1 4 loading checkpoint", flush=True)
-    time.sleep(120)
-elif mode == "fail":
-    print("error: " + opt["--checkpoint"] + ": not a checkpoint of this project", file=sys.stderr, flush=True)
-    sys.exit(1)
-else:  # write a bundle like core would, with the datagen the add-on put on PYTHONPATH
-    import numpy as np
-    from datagen import conventions as cv
-    from datagen.bundle import bundle_json, write_bundle_json
-    from datagen.dataset import View, write_cameras
-    out = Path(opt["--out"])
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "mesh.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-        "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
-        "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
-    K = cv.K_from_fov(40, 32, 32)
-    views = [View(K=K, c2w=cv.look_at(np.array([2.0, -1, 1]) * s, np.zeros(3)), width=32, height=32) for s in (1, 1.5)]
-    write_cameras(out / "cameras.json", views)
-    for i in range(3):
-        print(f"NS_PROGRESS {i + 1} 3 extracting", flush=True)
-    write_bundle_json(out, bundle_json(method="onet", files={"mesh": "mesh.ply", "cameras": "cameras.json"},
-        source={"dataset": opt["--dataset"], "instance": opt["--instance"]}, config={}, metrics={}, versions={}, seed=0))
+g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+(state / "pids").write_text(f"{os.getpid()} {g.pid}")
+print("NS_PROGRESS 1 4 loading checkpoint", flush=True)
+time.sleep(120)
 '''
 
 
 @pytest.fixture
-def fake_core(addon_prefs, tmp_path: Path, monkeypatch):
-    """A 'Python for core' that runs FAKE_CORE whatever module it is asked for."""
-    script = tmp_path / "fake_core.py"
-    script.write_text(FAKE_CORE)
-    exe = tmp_path / "fake-python"
+def process_tree(addon_prefs, tmp_path: Path, monkeypatch):
+    """A 'Python for core' that runs PROCESS_TREE whatever it is asked to run."""
+    script = tmp_path / "process_tree.py"
+    script.write_text(PROCESS_TREE)
+    exe = tmp_path / "tree-python"
     exe.write_text(f'#!/bin/sh\nexec "{sys.executable}" "{script}" "$@"\n')
     exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
     addon_prefs.core_python_path = str(exe)
     addon_prefs.log_dir = str(tmp_path / "logs")
     state = tmp_path / "state"
-    monkeypatch.setenv("FAKE_CORE_STATE", str(state))
+    monkeypatch.setenv("NS_TEST_STATE", str(state))
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"not really")
     (tmp_path / "ds").mkdir()
-    return {"state": state, "ckpt": ckpt, "dataset": tmp_path / "ds", "set_mode": lambda m: monkeypatch.setenv("FAKE_CORE_MODE", m)}
+    return {"state": state, "ckpt": ckpt, "dataset": tmp_path / "ds"}
 
 
 def _runner(addon):
@@ -96,18 +81,17 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_start_poll_cancel_through_operators(addon, fake_core, tmp_path: Path) -> None:
-    fake_core["set_mode"]("sleep")
+def test_start_poll_cancel_through_operators(addon, process_tree, tmp_path: Path) -> None:
     runner = _runner(addon)
     out = tmp_path / "bundle"
     r = bpy.ops.ns.reconstruct(
-        checkpoint=str(fake_core["ckpt"]), dataset=str(fake_core["dataset"]), instance="chair/000000",
+        checkpoint=str(process_tree["ckpt"]), dataset=str(process_tree["dataset"]), instance="chair/000000",
         out=str(out), mode="ASYNC",
     )  # fmt: skip
     assert r == {"FINISHED"}
     assert runner.is_running("reconstruct")
     deadline = time.monotonic() + 30
-    pids = fake_core["state"] / "pids"
+    pids = process_tree["state"] / "pids"
     while not (pids.exists() and _job_item("reconstruct").progress > 0):
         assert time.monotonic() < deadline, "no progress from the child"
         bpy.ops.ns.poll_jobs()  # what the timer does when Blender has an event loop
@@ -118,8 +102,8 @@ def test_start_poll_cancel_through_operators(addon, fake_core, tmp_path: Path) -
     child, grandchild = (int(x) for x in pids.read_text().split())
     assert _alive(child) and _alive(grandchild)
 
-    called = json.loads((fake_core["state"] / "argv.json").read_text())
-    assert called["argv"][:8] == ["-m", "core", "reconstruct", "--checkpoint", str(fake_core["ckpt"]), "--dataset", str(fake_core["dataset"]), "--instance"]
+    called = json.loads((process_tree["state"] / "argv.json").read_text())
+    assert called["argv"][:8] == ["-m", "core", "reconstruct", "--checkpoint", str(process_tree["ckpt"]), "--dataset", str(process_tree["dataset"]), "--instance"]
     assert called["argv"][called["argv"].index("--out") + 1] == str(out)
     assert "--progress-lines" in called["argv"]
     ext_dir = Path(addon.__file__).resolve().parents[1]
@@ -138,50 +122,121 @@ def test_start_poll_cancel_through_operators(addon, fake_core, tmp_path: Path) -
     assert log.is_file() and "core reconstruct" in log.read_text().splitlines()[0]
 
 
-def test_reconstruct_then_import_the_bundle(addon, fake_core, tmp_path: Path) -> None:
-    fake_core["set_mode"]("bundle")
+def _cams(coll) -> list:
+    return sorted((o for o in coll.all_objects if o.type == "CAMERA"), key=lambda o: o.name)
+
+
+def test_reconstruct_then_import_the_bundle(addon, real_core, tmp_path: Path) -> None:
     out = tmp_path / "bundle"
-    r = bpy.ops.ns.reconstruct(
-        checkpoint=str(fake_core["ckpt"]), dataset=str(fake_core["dataset"]), instance="chair/000003",
-        out=str(out), method="onet", mode="WAIT", timeout=60,
-    )  # fmt: skip
+    r = bpy.ops.ns.reconstruct(out=str(out), method="onet", **real_core["args"])
     assert r == {"FINISHED"}
-    argv = json.loads((fake_core["state"] / "argv.json").read_text())["argv"]
-    assert argv[argv.index("--method") + 1] == "onet"
+    b = read_bundle(out)
+    assert b.method == "onet" and b.source["instance"] == "sphere/000001"
     (coll,) = bpy.context.scene.collection.children
-    assert coll.name.startswith("onet chair/000003")
-    cams = [o for o in coll.all_objects if o.type == "CAMERA"]
-    assert len(cams) == 2 and len([o for o in coll.all_objects if o.type == "MESH"]) == 1
-    assert _job_item("reconstruct").state == "FINISHED" and "imported 2 camera" in _job_item("reconstruct").message
+    assert coll.name.startswith("onet sphere/000001")
+    cams = _cams(coll)
+    assert len(cams) == len(real_core["views"]) == 2
+    for cam, v in zip(cams, real_core["views"], strict=True):
+        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5)
+    item = _job_item("reconstruct")
+    assert item.state == "FINISHED" and "imported 2 camera" in item.message
+    log = Path(item.log_path).read_text()
+    assert "--method onet" in log.splitlines()[0] and "NS_PROGRESS" in log
 
 
-def test_failed_reconstruct_reports_the_childs_error(addon, fake_core, helpers, tmp_path: Path) -> None:
-    fake_core["set_mode"]("fail")
+def test_failed_reconstruct_reports_the_childs_error(addon, real_core, helpers, tmp_path: Path) -> None:
+    """The real core refuses a file that is not a checkpoint; its ``error:`` line is the report."""
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"not really")
     before = helpers.scene_fingerprint()
-    with pytest.raises(RuntimeError, match=r"model\.pt: not a checkpoint of this project"):
-        bpy.ops.ns.reconstruct(
-            checkpoint=str(fake_core["ckpt"]), dataset=str(fake_core["dataset"]), instance="chair/000000",
-            out=str(tmp_path / "b"), mode="WAIT", timeout=60,
-        )  # fmt: skip
+    args = {**real_core["args"], "checkpoint": str(bad)}
+    with pytest.raises(RuntimeError, match=r"reconstruct: failed: exit code 1: .*model\.pt: not a readable checkpoint"):
+        bpy.ops.ns.reconstruct(out=str(tmp_path / "b"), **args)
     assert helpers.scene_fingerprint() == before
+    assert not (tmp_path / "b").exists()
 
 
-def test_reconstruct_from_the_selection(addon, fake_core, tmp_path: Path) -> None:
-    """Input 'selection': the selected objects become a temporary dataset instance (point cloud,
-    no views) that core reconstructs from; the bundle is imported."""
-    fake_core["set_mode"]("bundle")
+@pytest.fixture
+def scratch(tmp_path: Path, monkeypatch) -> Path:
+    """The temporary folder the operators make their ns-selection-* datasets in (tempfile's)."""
+    folder = tmp_path / "scratch"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    return folder
+
+
+def test_reconstruct_from_the_selection(addon, real_core, scratch: Path, tmp_path: Path) -> None:
+    """Issue 9, end to end with the real core: the selected objects become a temporary dataset
+    instance (point cloud, mesh, two rendered views; no points.npz), the real ``python -m core
+    reconstruct`` reconstructs it, the bundle is imported with its cameras (their images packed),
+    and the temporary dataset is gone."""
+    selection_dataset = importlib.import_module(f"{addon.__name__}.selection_dataset")
     _cube_scene()
     out = tmp_path / "bundle"
-    r = bpy.ops.ns.reconstruct(checkpoint=str(fake_core["ckpt"]), source="SELECTION", out=str(out), mode="WAIT", timeout=60)
+    r = bpy.ops.ns.reconstruct(
+        checkpoint=real_core["args"]["checkpoint"], source="SELECTION", selection_views=2, out=str(out),
+        device="cpu", images="BACKGROUND", mode="WAIT", timeout=240,
+    )  # fmt: skip
+    assert r == {"FINISHED"}, r
+    b = read_bundle(out)
+    assert b.method == "onet" and b.source["instance"] == "selection/input"
+    tmp_ds = Path(b.source["dataset"])
+    assert tmp_ds.parent == scratch and tmp_ds.name.startswith("ns-selection-")
+    assert not tmp_ds.exists() and list(scratch.iterdir()) == []  # removed once imported
+    # The bundle's cameras are the selection's views: looking at the cube's centre (0.3, -0.2,
+    # 0.5) from where the add-on's sampler put them.
+    lo, hi = np.array([-0.7, -0.7, 0.0]), np.array([1.3, 0.3, 1.0])
+    settings = selection_dataset.SelectionRenderSettings(views=2, resolution=64, samples=8)
+    expected = selection_dataset.sample_views(np.stack([lo, hi]), settings)
+    views = b.views()
+    assert len(views) == 2
+    for v, e in zip(views, expected, strict=True):
+        np.testing.assert_allclose(v.c2w, e.c2w, atol=1e-6)
+        np.testing.assert_allclose(v.K, e.K, atol=1e-9)
+    (coll,) = [c for c in bpy.context.scene.collection.children if c.name.startswith("onet selection/input")]
+    cams = _cams(coll)
+    assert len(cams) == 2
+    for cam, v in zip(cams, views, strict=True):
+        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5)
+        img = cam.data.background_images[0].image
+        assert img.packed_file is not None and tuple(img.size) == (64, 64)  # survived the deletion
+    # core took the frame from pointcloud.npz (the instance has no points.npz): the selection's
+    # bounding-box centre and longest side. The reconstruction is in the world frame, inside the
+    # selection's padded box (extraction pads the canonical cube by 0.1; a 2-iteration model may
+    # also find nothing: then the bundle holds an empty mesh and only cameras come in).
+    centre, longest = (lo + hi) / 2, float((hi - lo).max())
+    np.testing.assert_allclose(b.source["loc"], centre, atol=1e-6)
+    assert b.source["scale"] == pytest.approx(longest)
+    meshes = [o for o in coll.all_objects if o.type == "MESH"]
+    assert len(meshes) <= 1
+    for m in meshes:
+        co = np.array([tuple(m.matrix_world @ p.co) for p in m.data.vertices])
+        assert np.all(np.abs(co - centre) <= 0.55 * longest + 1e-3)
+    item = _job_item("reconstruct")
+    assert item.state == "FINISHED" and "imported 2 camera" in item.message
+
+
+def test_reconstruct_from_the_selection_cleans_up_on_failure_and_cancel(addon, real_core, scratch: Path,
+                                                                       helpers, tmp_path: Path) -> None:  # fmt: skip
+    _cube_scene()
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"not really")
+    before = helpers.scene_fingerprint()
+    with pytest.raises(RuntimeError, match=r"model\.pt: not a readable checkpoint"):
+        bpy.ops.ns.reconstruct(checkpoint=str(bad), source="SELECTION", out=str(tmp_path / "b"), device="cpu",
+                               mode="WAIT", timeout=240)  # fmt: skip
+    assert list(scratch.iterdir()) == []
+    assert helpers.scene_fingerprint() == before
+    runner = _runner(addon)
+    r = bpy.ops.ns.reconstruct(checkpoint=real_core["args"]["checkpoint"], source="SELECTION", selection_views=3,
+                               out=str(tmp_path / "c"), mode="ASYNC")  # fmt: skip
     assert r == {"FINISHED"}
-    argv = json.loads((fake_core["state"] / "argv.json").read_text())["argv"]
-    ds_root = Path(argv[argv.index("--dataset") + 1])
-    assert argv[argv.index("--instance") + 1] == "selection/input"
-    inst = Dataset(ds_root).instance("selection/input")
-    pc = inst.load_pointcloud()
-    np.testing.assert_allclose(pc.loc, [0.3, -0.2, 0.5], atol=1e-6)
-    assert inst.views() == []
-    assert any(c.name.startswith("onet selection/input") for c in bpy.context.scene.collection.children)
+    (tmp_ds,) = scratch.iterdir()
+    for _ in range(3):  # prepared, mesh and point cloud written, one view rendered
+        runner.poll("reconstruct")
+    assert runner.is_running("reconstruct") and tmp_ds.is_dir()
+    assert bpy.ops.ns.cancel_job(slot="reconstruct") == {"FINISHED"}
+    assert list(scratch.iterdir()) == []
 
 
 def test_reconstruct_refuses_a_missing_checkpoint(addon, addon_prefs, tmp_path: Path) -> None:
@@ -304,3 +359,41 @@ def test_cancel_selection_render_leaves_nothing(addon, addon_prefs, helpers, tmp
     assert after == before
     assert not (out / "selection" / "Cube").exists()
     assert list((out / "selection").iterdir()) == []  # no .tmp- leftovers
+
+
+def test_selection_manifest_update_takes_the_manifest_lock(addon, addon_prefs, tmp_path: Path) -> None:
+    """Adding the selection to a dataset whose manifest a render run is updating: the add-on waits
+    for the run's manifest lock and re-reads the manifest under it, so neither record is lost.
+    (Without the lock the run's write, from the copy it read before, would drop the selection's.)"""
+    addon_prefs.log_dir = str(tmp_path / "logs")
+    _cube_scene()
+    out = tmp_path / "ds"
+    assert bpy.ops.ns.render_selection(out=str(out), instance_name="first", views=1, resolution=16, samples=1,
+                                       mode="WAIT", timeout=120) == {"FINISHED"}  # fmt: skip
+    lock = FileLock(out / MANIFEST_LOCK)
+    assert lock.acquire(blocking=False)  # a render run's read-modify-write, as datagen.manifest does it
+    stale = read_json(out / MANIFEST)
+    hold = 4.0
+
+    def the_run_writes_and_releases() -> None:
+        time.sleep(hold)
+        stale["instances"]["chair/000000"] = {"seed": 1, "status": "failed", "error": "by the run"}
+        (out / MANIFEST).write_text(json.dumps(stale))
+        lock.release()
+
+    t = threading.Thread(target=the_run_writes_and_releases, daemon=True)
+    t0 = time.monotonic()
+    t.start()
+    try:
+        assert bpy.ops.ns.render_selection(out=str(out), instance_name="second", views=1, resolution=16, samples=1,
+                                           mode="WAIT", timeout=120) == {"FINISHED"}  # fmt: skip
+    finally:
+        t.join(hold + 5)
+        lock.release()
+    assert time.monotonic() - t0 >= hold  # it waited for the lock
+    doc = read_json(out / MANIFEST)
+    assert set(doc["instances"]) == {"selection/first", "selection/second", "chair/000000"}
+    assert sorted(doc["classes"]) == ["selection"]
+    rec = doc["instances"]["selection/second"]
+    assert rec["status"] == "complete" and "rgb/000000.png" in rec["sha256"] and "points.npz" not in rec["sha256"]
+    assert Dataset(out).instance_ids() == ["selection/first", "selection/second"]

@@ -7,10 +7,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import bpy
 import numpy as np
 import pytest
-
-bpy = pytest.importorskip("bpy")
 
 
 @pytest.fixture
@@ -132,6 +131,48 @@ def case_nerf_no_intrinsics(helpers, tmp: Path):
     p = tmp / "transforms.json"
     p.write_text(json.dumps({"w": 8, "h": 8, "frames": [{"transform_matrix": np.eye(4).tolist()}]}))
     return "import_nerf", {"filepath": str(p)}, r"transforms\.json: frames\[0\]\.: no intrinsics"
+
+
+def case_nerf_mirrored_camera(helpers, tmp: Path):
+    """A negative scale is no camera Blender renders (a mirror), scaled or not."""
+    T = np.diag([-2.0, 2.0, 2.0, 1.0])
+    frames = [{"file_path": "./r_0", "transform_matrix": T.tolist()}]
+    return "import_nerf", {"filepath": str(_nerf(tmp, frames))}, (
+        r"transforms\.json: frames\[0\]\.transform_matrix: c2w is not a rigid transform .*; "
+        r"it is not a scaled camera either: the matrix mirrors"
+    )
+
+
+def case_nerf_sheared_camera(helpers, tmp: Path):
+    """A rotated camera under a non-uniformly scaled parent: its axes are not perpendicular."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, 3.0, 1.0]) @ np.array([[0.8, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]])
+    frames = [{"file_path": "./r_0", "transform_matrix": T.tolist()}]
+    return "import_nerf", {"filepath": str(_nerf(tmp, frames))}, r"frames\[0\]\.transform_matrix: .*the axes are not perpendicular"
+
+
+def case_nerf_size_below_a_pixel(helpers, tmp: Path):
+    return "import_nerf", {"filepath": str(_nerf(tmp, w=0.5))}, r"transforms\.json: frames\[0\]\.w and h must be at least 1 pixel"
+
+
+def case_instance_cameras_without_conventions(helpers, tmp: Path):
+    """A cameras.json that does not say it follows our conventions is not read as if it did."""
+    from datagen.dataset import write_cameras
+
+    inst = tmp / "ds" / "chair" / "000000"
+    write_cameras(inst / "cameras.json", helpers.random_views(np.random.default_rng(1), 2, 16, 16))
+    _edit_json(inst / "cameras.json", lambda d: d.pop("conventions"))
+    return "import_dataset_instance", {"directory": str(inst)}, r"cameras\.json: missing key 'conventions'"
+
+
+def case_instance_mesh_without_its_frame(helpers, tmp: Path):
+    """mesh.ply is canonical; with neither pointcloud.npz nor points.npz nothing places it."""
+    from datagen.dataset import write_cameras
+
+    inst = tmp / "ds" / "chair" / "000000"
+    write_cameras(inst / "cameras.json", helpers.random_views(np.random.default_rng(1), 2, 16, 16))
+    helpers.write_mesh(inst / "mesh.ply")
+    return "import_dataset_instance", {"directory": str(inst)}, r"000000: neither pointcloud\.npz nor points\.npz is there"
 
 
 def case_srn_no_intrinsics(helpers, tmp: Path):

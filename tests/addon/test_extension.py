@@ -3,9 +3,7 @@ enabled, its panel registered, and disabled cleanly."""
 
 from pathlib import Path
 
-import pytest
-
-bpy = pytest.importorskip("bpy")
+import bpy
 
 EXT_ID = "neural_scenes"
 

@@ -9,16 +9,14 @@ import json
 import math
 from pathlib import Path
 
+import bpy
 import numpy as np
 import pytest
+from bpy_extras.object_utils import world_to_camera_view
+from mathutils import Vector
 
-bpy = pytest.importorskip("bpy")
-
-from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
-from mathutils import Vector  # noqa: E402
-
-from datagen import conventions as cv  # noqa: E402
-from datagen.dataset import PointCloud, write_cameras, write_pointcloud  # noqa: E402
+from datagen import conventions as cv
+from datagen.dataset import PointCloud, write_cameras, write_pointcloud
 
 TOL_PX = 1e-3
 
@@ -303,3 +301,117 @@ def test_empty_reconstruction_imports_the_cameras_with_a_warning(addon, helpers,
     assert len(res.cameras) == 2 and res.meshes == []
     assert any("0 vertices" in w for w in res.warnings)
     assert bpy.ops.ns.import_bundle(filepath=str(root)) == {"FINISHED"}
+
+
+# ----------------------------------------------------------------------------------------------
+# Our own NeRF exports come back onto their dataset; BlenderNeRF's files as Blender renders them
+
+
+def _nerf_source(root: Path) -> list:
+    """A one-instance dataset (written by datagen's instance writer) whose views sit 1.5-3 m away:
+    the synthetic NeRF export scales it into 2-6 m."""
+    from datagen import dataset as ds
+    from datagen.writers import InstanceWriter, new_instance
+
+    rng = np.random.default_rng(21)
+    manifest = ds.new_manifest(seed=0, settings={}, classes=["ball"], generator_version="t", blender_version=None)
+    K = cv.K_from_fov(45, 32, 24)
+    with new_instance(root / "ball" / "000000") as w:
+        w.write_params({})
+        w.write_mesh(np.eye(3), [[0, 1, 2]])
+        w.write_pointcloud(PointCloud(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), [0.2, 0.1, 0.3], 0.8))
+        for i in range(6):
+            eye = rng.normal(size=3)
+            eye = eye / np.linalg.norm(eye) * rng.uniform(1.5, 2.5) + [0.2, 0.1, 0.3]
+            v = InstanceWriter.view(i, K, cv.look_at(eye, [0.2, 0.1, 0.3]), 32, 24, 1.0, 3.0, depth=False, normal=False)
+            w.write_view(v, rgba=np.full((24, 32, 4), 128, np.uint8))
+        manifest["instances"]["ball/000000"] = w.finish(seed=0)
+    ds.atomic_write_json(root / ds.MANIFEST, manifest)
+    return ds.Dataset(root).instance("ball/000000").views()
+
+
+@pytest.mark.parametrize("up_axis", ["z", "y"])
+@pytest.mark.parametrize("which", ["transforms_train.json", "folder"])
+def test_nerf_export_lines_up_with_its_dataset(addon, tmp_path: Path, up_axis: str, which: str) -> None:
+    """export world = scene_scale * (up-axis rotation @ dataset world): the importer divides the
+    scale out and turns the up axis back, so each camera is the dataset's camera."""
+    from datagen.exporters import export
+
+    views = _nerf_source(tmp_path / "ds")
+    out = export(tmp_path / "ds", "nerf", tmp_path / "nerf", up_axis=up_axis)
+    scene_dir = out / "ball" / "000000"
+    meta = json.loads((scene_dir / "transforms.json").read_text())["neural_scenes"]
+    assert meta["scene_scale"] > 1.2 and meta["up_axis"] == up_axis  # really scaled (and turned)
+    path = scene_dir / "transforms_train.json" if which != "folder" else scene_dir
+    assert bpy.ops.ns.import_nerf(filepath=str(path), images="BACKGROUND") == {"FINISHED"}
+    coll = bpy.context.scene.collection.children[0]
+    cams = cams_of(coll)
+    assert len(cams) == (len(views) if which == "folder" else 4)  # all frames, or the train split
+    rng = np.random.default_rng(0)
+    for cam in cams:
+        i = int(cam.name.rsplit("r_", 1)[1].split(".")[0])
+        v = views[i]
+        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-6)
+        assert_reproduces(cam, v.K, v.c2w, v.width, v.height, rng)
+
+
+def _blendernerf_frame(scene, cam_obj) -> dict:
+    """What BlenderNeRF's get_camera_intrinsics and get_camera_extrinsics write for a landscape
+    camera with AUTO fit: sizes as resolution x percentage / 100 *unrounded*, fl from that width,
+    the principal point at its centre, and matrix_world as it is (scale included)."""
+    r, cam = scene.render, cam_obj.data
+    w = r.resolution_x * r.resolution_percentage / 100
+    h = r.resolution_y * r.resolution_percentage / 100
+    fl = cam.lens / cam.sensor_width * w
+    return {"camera_angle_x": cam.angle_x, "fl_x": fl, "fl_y": fl * r.pixel_aspect_x / r.pixel_aspect_y,
+            "cx": w / 2, "cy": h / 2, "w": w, "h": h, "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+            "frames": [{"file_path": "train/0001.png", "transform_matrix": [list(row) for row in cam_obj.matrix_world]}]}  # fmt: skip
+
+
+@pytest.mark.parametrize("percentage", [33, 50])
+def test_blendernerf_fractional_size_and_scaled_camera(addon, tmp_path: Path, percentage: int) -> None:
+    """Accepted as Blender renders them: w x h = 1920 x 1080 x 33 % = 633.6 x 356.4 becomes the
+    633 x 356 pixels Blender renders, with the K the renderer uses (conventions.blender_to_K, which
+    test_blender_camera pins to Blender); the camera object's scale (2, 0.5, 1.5) is removed, and
+    Blender's own projection through the scaled original agrees with the imported camera."""
+    from mathutils import Euler
+
+    scene = bpy.context.scene
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = 1920, 1080, percentage
+    data = bpy.data.cameras.new("original")
+    original = bpy.data.objects.new("original", data)
+    scene.collection.objects.link(original)
+    data.lens, data.shift_x = 42.0, 0.0
+    original.location = (3.0, -4.0, 2.0)
+    original.rotation_euler = Euler((1.1, 0.1, 0.6))
+    original.scale = (2.0, 0.5, 1.5)
+    bpy.context.view_layer.update()
+    bc = cv.BlenderCamera(lens=42.0, sensor_width=data.sensor_width, sensor_height=data.sensor_height, sensor_fit="AUTO",
+                          resolution_x=1920, resolution_y=1080, resolution_percentage=percentage)  # fmt: skip
+    K_render, W, H = cv.blender_to_K(bc)
+    rng = np.random.default_rng(percentage)
+    pose = np.array(original.matrix_world.normalized())
+    pts = points_in_view(K_render, cv.matrix_world_to_c2w(pose), W, H, rng)
+    theirs = blender_project(original, pts)  # Blender's view of the scaled camera, before import
+    doc = _blendernerf_frame(scene, original)
+    path = tmp_path / "transforms_train.json"
+    path.write_text(json.dumps(doc))
+    importers = __import__(f"{addon.__name__}.importers", fromlist=["x"])
+    res = importers.import_nerf_transforms(path, bpy.context)
+    (cam,) = res.cameras
+    np.testing.assert_allclose(np.array(cam.matrix_world), pose, atol=1e-6)
+    assert (r.resolution_x, r.resolution_y, r.resolution_percentage) == (W, H, 100)
+    np.testing.assert_allclose(np.array(cam["ns_K"]).reshape(3, 3), K_render, rtol=1e-9, atol=1e-9)
+    assert any("camera-object scale" in w and "2, 0.5, 1.5" in w for w in res.warnings), res.warnings
+    fractional = [w for w in res.warnings if "not a whole number of pixels" in w]
+    if percentage == 33:
+        assert (W, H) == (633, 356) and len(fractional) == 1 and "633.6 x 356.4" in fractional[0]
+    else:
+        assert (W, H) == (960, 540) and not fractional
+        # Whole pixels: Blender's world_to_camera_view is the renderer's projection; the imported
+        # (unscaled) camera sees what the scaled original saw.
+        ours = blender_project(cam, pts)
+        assert np.abs(ours - theirs).max() < TOL_PX
+    # and through the operator, which reports the warnings
+    assert bpy.ops.ns.import_nerf(filepath=str(path)) == {"FINISHED"}

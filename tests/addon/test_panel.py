@@ -7,9 +7,7 @@ from __future__ import annotations
 import importlib
 from types import SimpleNamespace
 
-import pytest
-
-bpy = pytest.importorskip("bpy")
+import bpy
 
 
 class Layout:

@@ -8,43 +8,22 @@ a torch environment."""
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import subprocess
-import sys
 from pathlib import Path
 
+import bpy
 import numpy as np
-import pytest
 
-bpy = pytest.importorskip("bpy")
-
-from datagen import conventions as cv  # noqa: E402
-from datagen.bundle import read_bundle  # noqa: E402
-from datagen.dataset import Dataset  # noqa: E402
+from datagen import conventions as cv
+from datagen.bundle import read_bundle
+from datagen.dataset import Dataset
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def torch_python() -> str:
-    if importlib.util.find_spec("torch") is not None:
-        return sys.executable
-    named = os.environ.get("NS_TORCH_PYTHON")
-    if not named:
-        pytest.fail("no torch here: set NS_TORCH_PYTHON to a Python with torch (scripts/test.sh does)")
-    return named
-
-TINY_ONET = [
-    "--c-dim", "16", "--encoder-hidden", "16", "--decoder-hidden", "16", "--n-points", "256",
-    "--n-inputs", "128", "--batch-size", "1", "--resolution0", "8", "--upsampling-steps", "1",
-]  # fmt: skip
-
-
-def test_render_train_reconstruct_import(addon, addon_prefs, tmp_path: Path) -> None:
+def test_render_train_reconstruct_import(addon, addon_prefs, helpers, tmp_path: Path) -> None:
     addon_prefs.log_dir = str(tmp_path / "logs")
     addon_prefs.project_root = str(ROOT)  # core is not in the extension: the checkout provides it
-    core_py = torch_python()
-    addon_prefs.core_python_path = core_py
+    addon_prefs.core_python_path = helpers.torch_python()
     ds_dir = tmp_path / "ds"
     assert bpy.ops.ns.render_dataset(
         out=str(ds_dir), classes="chair", instances=1, views=2, resolution=32, samples=1, mode="WAIT", timeout=80
@@ -52,19 +31,14 @@ def test_render_train_reconstruct_import(addon, addon_prefs, tmp_path: Path) -> 
     (iid,) = Dataset(ds_dir).instance_ids()
 
     run = tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    train = subprocess.run(
-        [core_py, "-m", "core", "train", "onet", "--dataset", str(ds_dir), "--out", str(run),
-         "--iterations", "2", "--validate-every", "2", "--checkpoint-every", "2", "--val-points", "500",
-         "--no-progress-bar", *TINY_ONET],
-        capture_output=True, text=True, timeout=80, env=env,
-    )  # fmt: skip
-    assert train.returncode == 0, train.stderr[-2000:]
+    helpers.train_tiny_onet(ds_dir, run, timeout=300)
 
     bundle = tmp_path / "bundle"
+    # core's metrics of a 2-iteration model's mesh (a box around the chair) take tens of seconds
+    # on two busy cores: nearest-neighbour queries far from the surface.
     r = bpy.ops.ns.reconstruct(
         checkpoint=str(run / "checkpoint.pt"), dataset=str(ds_dir), instance=iid, out=str(bundle),
-        method="onet", device="cpu", images="BACKGROUND", mode="WAIT", timeout=80,
+        method="onet", device="cpu", images="BACKGROUND", mode="WAIT", timeout=300,
     )  # fmt: skip
     assert r == {"FINISHED"}
     b = read_bundle(bundle)

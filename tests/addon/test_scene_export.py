@@ -12,10 +12,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import bpy
 import numpy as np
 import pytest
-
-bpy = pytest.importorskip("bpy")
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -24,20 +24,17 @@ import importlib.util
 import json
 import os
 import struct
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
+import bpy
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
-
-from datagen import conventions as cv  # noqa: E402
-from datagen import dataset as ds  # noqa: E402
-from datagen.bundle import KIND  # noqa: E402
+from datagen import conventions as cv
+from datagen import dataset as ds
+from datagen.bundle import KIND
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -381,57 +378,7 @@ def test_largest_resolution_blender_holds_is_exact(addon, tmp_path: Path) -> Non
 # 4. ns.reconstruct with the real core: an out folder that is not a bundle
 
 
-def torch_python() -> str:
-    if importlib.util.find_spec("torch") is not None:
-        return sys.executable
-    named = os.environ.get("NS_TORCH_PYTHON")
-    if not named:
-        pytest.fail("no torch here: set NS_TORCH_PYTHON to a Python with torch (scripts/test.sh does)")
-    return named
-
-
-@pytest.fixture(scope="session")
-def tiny_model(tmp_path_factory) -> dict[str, Path]:
-    """A two-instance dataset of spheres (written with datagen's writers) and a 2-iteration ONet
-    trained on it by the real ``python -m core train``."""
-    root = tmp_path_factory.mktemp("tiny")
-    dataset = root / "ds"
-    rng = np.random.default_rng(0)
-    ids = ["sphere/000000", "sphere/000001"]
-    manifest = ds.new_manifest(seed=0, settings={}, classes=["sphere"], generator_version="tests", blender_version=None)
-    for iid in ids:
-        inst = dataset / iid
-        pts = rng.uniform(-0.55, 0.55, (2048, 3)).astype(np.float32)
-        ds.write_points(inst / ds.POINTS, ds.Points(pts, np.linalg.norm(pts, axis=1) < 0.4, np.zeros(3, np.float32), 1.0))
-        n = rng.normal(size=(2048, 3))
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        ds.write_pointcloud(inst / ds.POINTCLOUD, ds.PointCloud((0.4 * n).astype(np.float32), n.astype(np.float32), np.zeros(3, np.float32), 1.0))
-        ds.write_cameras(inst / ds.CAMERAS, [])
-        ds.atomic_write_json(inst / ds.PARAMS, {})
-        manifest["instances"][iid] = {"seed": 0, "status": "complete"}
-    ds.atomic_write_json(dataset / ds.MANIFEST, manifest)
-    ds.write_splits(dataset, {"train": ids[:1], "val": ids[1:], "test": ids[1:]})
-    run = root / "run"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    train = subprocess.run(
-        [torch_python(), "-m", "core", "train", "onet", "--dataset", str(dataset), "--out", str(run),
-         "--iterations", "2", "--validate-every", "2", "--checkpoint-every", "2", "--val-points", "500",
-         "--no-progress-bar", "--c-dim", "16", "--encoder-hidden", "16", "--decoder-hidden", "16",
-         "--n-points", "256", "--n-inputs", "128", "--batch-size", "1", "--resolution0", "8", "--upsampling-steps", "1"],
-        capture_output=True, text=True, timeout=300, env=env,
-    )  # fmt: skip
-    assert train.returncode == 0, train.stderr[-2000:]
-    return {"dataset": dataset, "checkpoint": run / "checkpoint.pt", "instance": Path(ids[1])}
-
-
-@pytest.fixture
-def real_core(addon_prefs, tiny_model, tmp_path: Path) -> dict:
-    addon_prefs.core_python_path = torch_python()
-    addon_prefs.project_root = str(ROOT)
-    addon_prefs.log_dir = str(tmp_path / "logs")
-    args = {"checkpoint": str(tiny_model["checkpoint"]), "dataset": str(tiny_model["dataset"]),
-            "instance": str(tiny_model["instance"]), "device": "cpu", "mode": "WAIT", "timeout": 240}  # fmt: skip
-    return {"args": args, "logs": tmp_path / "logs", "dataset": tiny_model["dataset"]}
+# torch_python, tiny_model and real_core: tests/addon/conftest.py (shared with test_background).
 
 
 def _user_folder(path: Path) -> Path:
@@ -538,6 +485,8 @@ def test_render_selection_checks_again_before_the_swap(addon, addon_prefs, helpe
     out = tmp_path / "mine"
     assert bpy.ops.ns.render_selection(out=str(out), views=1, resolution=16, samples=1, mode="ASYNC") == {"FINISHED"}
     runner.poll("selection")  # prepared, nothing written yet
+    runner.poll("selection")  # the instance is being assembled beside its place (checked free then)
+    assert [p.name.startswith(".tmp-Cube-") for p in (out / "selection").iterdir()] == [True]
     _user_folder(out / "selection" / "Cube")
     files = tree(out)
     deadline = time.monotonic() + 120
@@ -545,6 +494,7 @@ def test_render_selection_checks_again_before_the_swap(addon, addon_prefs, helpe
         assert time.monotonic() < deadline
     state, message = runner.outcome("selection")
     assert state == "FAILED" and "Cube: exists and is not a dataset instance" in message
+    files = {k: v for k, v in files.items() if ".tmp-Cube-" not in k}
     assert tree(out) == files  # the user's folder as it was, no .tmp- sibling, no manifest
     after = helpers.scene_fingerprint()
     after["images"].remove("Render Result")

@@ -152,3 +152,119 @@ def test_look_at_points_the_optical_axis_at_the_target() -> None:
     assert uv_up[0, 1] < 40
     with pytest.raises(cv.ConventionError):
         cv.look_at([0, 0, 2], [0, 0, 0])
+
+
+# ----------------------------------------------------------------------------------------------
+# Canonical frame <-> world, the up axis, similarities
+
+
+def test_canonical_frame_and_world_round_trip() -> None:
+    rng = np.random.default_rng(3)
+    world = rng.uniform([-2, 1, 0], [3, 1.5, 0.2], (500, 3))
+    loc, scale = cv.canonical_frame(world)
+    canon = cv.world_to_canonical(world, loc, scale)
+    assert np.abs(canon).max() == pytest.approx(0.5) and (canon.max(0) - canon.min(0)).max() == pytest.approx(1.0)
+    np.testing.assert_allclose(canon.max(0), -canon.min(0), atol=1e-12)  # centred
+    np.testing.assert_allclose(cv.canonical_to_world(canon, loc, scale), world, atol=1e-12)
+    M, Minv = cv.canonical_to_world_matrix(loc, scale), cv.world_to_canonical_matrix(loc, scale)
+    np.testing.assert_allclose(canon @ M[:3, :3].T + M[:3, 3], world, atol=1e-12)
+    np.testing.assert_allclose(M @ Minv, np.eye(4), atol=1e-12)
+    for bad in (np.zeros((0, 3)), np.ones((4, 3)), np.array([[0, 0, np.nan]])):
+        with pytest.raises(cv.ConventionError, match="canonical_frame"):
+            cv.canonical_frame(bad)
+
+
+def test_up_axis_rotation_is_the_documented_proper_rotation() -> None:
+    R = cv.up_axis_rotation("y")[:3, :3]
+    np.testing.assert_array_equal(R @ [1.0, 2.0, 3.0], [1.0, 3.0, -2.0])  # (x, y, z) -> (x, z, -y)
+    assert np.linalg.det(R) == 1.0
+    np.testing.assert_array_equal(cv.up_axis_rotation("z"), np.eye(4))
+    np.testing.assert_array_equal(R, cv.Z_UP_TO_Y_UP)
+    assert cv.up_axis_of(cv.up_axis_rotation("y")) == "y" and cv.up_axis_of(np.eye(3)) == "z"
+    assert cv.up_axis_of(np.diag([1.0, -1.0, -1.0])) is None
+    with pytest.raises(ValueError, match="up_axis"):
+        cv.up_axis_rotation("Y")
+
+
+@given(st.integers(0, 2**31), st.floats(0.01, 100.0))
+def test_transform_pose_sees_the_transformed_scene_the_same(seed: int, s: float) -> None:
+    rng = np.random.default_rng(seed)
+    c2w = random_c2w(seed)
+    A = cv.similarity(s, random_rotation(rng), rng.uniform(-3, 3, 3))
+    K = cv.K_from_fov(50, 64, 48)
+    pts = c2w[:3, :3] @ np.array([[0.1, -0.2, 2.0], [0.3, 0.1, 4.0]]).T
+    pts = pts.T + c2w[:3, 3]
+    moved = cv.transform_pose(c2w, A)
+    cv.check_c2w(moved)
+    uv, z = cv.project(pts, K, c2w)
+    uv2, z2 = cv.project(pts @ A[:3, :3].T + A[:3, 3], K, moved)
+    np.testing.assert_allclose(uv2, uv, atol=1e-6)
+    np.testing.assert_allclose(z2, s * z, rtol=1e-9)
+    with pytest.raises(cv.ConventionError, match="rotation, a uniform scale"):
+        cv.transform_pose(c2w, np.diag([1.0, 2.0, 1.0, 1.0]))
+
+
+# ----------------------------------------------------------------------------------------------
+# What Blender renders from a scaled camera or a fractional resolution (BlenderNeRF's files)
+
+
+def test_pose_without_scale_removes_a_camera_objects_scale() -> None:
+    c2w = random_c2w(11)
+    mw = cv.c2w_to_matrix_world(c2w)
+    for scale in ([2.0, 2.0, 2.0], [0.5, 1.0, 3.0]):
+        scaled = mw @ np.diag([*scale, 1.0])
+        pose, got = cv.pose_without_scale(scaled)
+        np.testing.assert_allclose(pose, mw, atol=1e-12)
+        np.testing.assert_allclose(got, scale, rtol=1e-12)
+    shear = np.eye(4)
+    shear[0, 1] = 0.3
+    mirror = np.diag([1.0, -1.0, 1.0, 1.0])
+    flat = np.diag([1.0, 0.0, 1.0, 1.0])
+    for bad, message in ((mw @ shear, "not perpendicular"), (mw @ mirror, "mirrors"), (flat, "length 0")):
+        with pytest.raises(cv.ConventionError, match=message):
+            cv.pose_without_scale(bad)
+    projective = np.array(mw)
+    projective[3, 2] = 0.1
+    with pytest.raises(cv.ConventionError, match="last row"):
+        cv.pose_without_scale(projective)
+
+
+def _unrounded_K(cam: cv.BlenderCamera) -> tuple[np.ndarray, float, float]:
+    """blender_to_K's formulas on the unrounded frame (resolution x percentage / 100 as a float):
+    what Blender's world_to_camera_view and add-ons like BlenderNeRF compute."""
+    w = cam.resolution_x * cam.resolution_percentage / 100
+    h = cam.resolution_y * cam.resolution_percentage / 100
+    par = cam.pixel_aspect_y / cam.pixel_aspect_x
+    fit = cam.sensor_fit if cam.sensor_fit != "AUTO" else ("HORIZONTAL" if cam.pixel_aspect_x * w >= cam.pixel_aspect_y * h else "VERTICAL")
+    S = cam.sensor_height if cam.sensor_fit == "VERTICAL" else cam.sensor_width
+    view = w if fit == "HORIZONTAL" else par * h
+    fx = cam.lens / S * view
+    K = np.array([[fx, 0, w / 2 - cam.shift_x * view], [0, fx / par, h / 2 + cam.shift_y * view / par], [0, 0, 1.0]])
+    return K, w, h
+
+
+@settings(max_examples=300, deadline=None)
+@given(cameras)
+def test_K_at_rendered_size_is_blenders_K_at_the_truncated_size(cam: cv.BlenderCamera) -> None:
+    K, w, h = _unrounded_K(cam)
+    W, H = cam.width, cam.height
+    fit = cam.sensor_fit
+    if fit == "AUTO":  # resolved on the truncated size, as Blender does (may differ from w, h's)
+        fit = "HORIZONTAL" if cam.pixel_aspect_x * W >= cam.pixel_aspect_y * H else "VERTICAL"
+    got, W2, H2 = cv.K_at_rendered_size(K, w, h, fit)
+    want, W3, H3 = cv.blender_to_K(cam)
+    assert (W2, H2) == (W3, H3) == (W, H)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+def test_K_at_rendered_size_leaves_whole_sizes_and_refuses_tiny_ones() -> None:
+    K = cv.K_from_fov(40, 64, 48)
+    got, W, H = cv.K_at_rendered_size(K, 64.0, 48.0)
+    assert (W, H) == (64, 48) and np.array_equal(got, K)
+    # 1920 x 1080 at 33 %: BlenderNeRF writes w = 633.6, h = 356.4, cx = 316.8; Blender renders 633 x 356.
+    K = np.array([[633.6 * 50 / 36, 0, 316.8], [0, 633.6 * 50 / 36, 178.2], [0, 0, 1]])
+    got, W, H = cv.K_at_rendered_size(K, 633.6, 356.4)
+    assert (W, H) == (633, 356)
+    np.testing.assert_allclose(got, cv.blender_to_K(cv.BlenderCamera(resolution_percentage=33))[0], rtol=1e-12)
+    with pytest.raises(cv.ConventionError, match="at least 1 x 1"):
+        cv.K_at_rendered_size(K, 0.5, 10.0)

@@ -286,3 +286,66 @@ def test_manifest_status_must_be_known(tmp_path: Path) -> None:
     doc["instances"]["c/000000"] = {"seed": 0, "status": "pending"}
     with pytest.raises(ds.DatasetError, match=r"instances\['c/000000'\].status is 'pending'"):
         ds.validate_manifest(doc, tmp_path / "manifest.json")
+
+
+# --- the conventions block of cameras.json ----------------------------------------------------
+
+
+@pytest.mark.parametrize("edit", ["missing", "foreign", "not-a-dict"])
+def test_cameras_json_with_foreign_or_missing_conventions_is_refused(tmp_path: Path, edit: str) -> None:
+    """docs/CONVENTIONS.md: readers refuse a file whose conventions block differs or is absent."""
+    d = make_dataset(tmp_path, 1)
+    path = tmp_path / "mug/000000/cameras.json"
+    doc = json.loads(path.read_text())
+    assert doc["conventions"] == cv.CONVENTIONS  # what write_cameras writes
+    if edit == "missing":
+        del doc["conventions"]
+        message = r"cameras\.json: missing key 'conventions'"
+    elif edit == "foreign":
+        doc["conventions"]["camera"] = "opengl: x right, y up, -z forward"
+        message = r"cameras\.json: conventions\['camera'\] is 'opengl: x right, y up, -z forward', this reader expects"
+    else:
+        doc["conventions"] = "opencv"
+        message = r"cameras\.json: 'conventions' must be dict"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ds.DatasetError, match=message) as e:
+        d.instance("mug/000000").views()
+    assert str(e.value).startswith(str(path))
+
+
+# --- loc/scale from whichever point file has them ---------------------------------------------
+
+
+def test_frame_prefers_pointcloud_and_falls_back_to_points(tmp_path: Path) -> None:
+    d = make_dataset(tmp_path, 1)
+    inst = d.instance("mug/000000")
+    pts, nrm = inst.load_pointcloud().points, inst.load_pointcloud().normals
+    occ = inst.load_points()
+    loc, scale = np.array([0.25, -1.5, 3.0], np.float32), 2.5
+    ds.write_pointcloud(inst.path(ds.POINTCLOUD), ds.PointCloud(pts, nrm, loc, scale))
+    ds.write_points(inst.path(ds.POINTS), ds.Points(occ.points, occ.occupancies, loc, scale))
+    got_loc, got_scale = inst.frame()
+    np.testing.assert_array_equal(got_loc, loc)
+    assert got_scale == scale and got_loc.dtype == np.float64
+    os.unlink(inst.path(ds.POINTCLOUD))  # points.npz alone (an ONet-only instance)
+    np.testing.assert_array_equal(inst.frame()[0], loc)
+    ds.write_pointcloud(inst.path(ds.POINTCLOUD), ds.PointCloud(pts, nrm, loc, scale))
+    os.unlink(inst.path(ds.POINTS))  # pointcloud.npz alone (a "render selection" instance)
+    assert inst.frame()[1] == scale
+    os.unlink(inst.path(ds.POINTCLOUD))
+    with pytest.raises(ds.DatasetError, match=r"000000: neither pointcloud\.npz nor points\.npz is there"):
+        inst.frame()
+
+
+def test_frame_files_that_disagree_are_refused(tmp_path: Path) -> None:
+    d = make_dataset(tmp_path, 1)
+    inst = d.instance("mug/000000")
+    p = inst.load_points()
+    ds.write_points(inst.path(ds.POINTS), ds.Points(p.points, p.occupancies, np.zeros(3), 1.5))
+    with pytest.raises(ds.DatasetError, match=r"points\.npz: loc \[0\.0, 0\.0, 0\.0\] / scale 1\.5 disagree with pointcloud\.npz's"):
+        inst.frame()
+    # A bad loc/scale in the preferred file is named too.
+    pc = inst.load_pointcloud()
+    ds.write_pointcloud(inst.path(ds.POINTCLOUD), ds.PointCloud(pc.points, pc.normals, np.zeros(3), -1.0))
+    with pytest.raises(ds.DatasetError, match=r"pointcloud\.npz: scale must be one finite positive number"):
+        inst.frame()

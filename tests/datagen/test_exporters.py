@@ -221,6 +221,7 @@ def test_nerf_round_trip(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
         for split in ("train", "val", "test"):
             for f in load_nerf_split(scene, split):
                 assert f["meta"]["neural_scenes"]["scene_scale"] == s
+                assert f["meta"]["neural_scenes"]["up_axis"] == "z"
                 i = f["frame"]["view_index"]
                 seen.append(i)
                 v = views[i]
@@ -326,6 +327,7 @@ def test_nerf_y_up_rotates_the_world(centred_dataset: ds.Dataset, tmp_path: Path
     for f in load_nerf_split(out / inst.id, "train"):
         i = f["frame"]["view_index"]
         np.testing.assert_allclose(f["c2w"], R @ inst.views()[i].c2w, atol=1e-6)
+        assert f["meta"]["neural_scenes"]["up_axis"] == "y"  # so an importer can turn it back
         assert "depth_file_path" not in f["frame"]
         assert f["img"].shape[2] == 3 and (f["img"][inst.load_rgba(i)[..., 3] == 0] == 255).all()
 

@@ -9,19 +9,17 @@ are straight-alpha sRGB, and the same seed gives the same bytes.
 import json
 from pathlib import Path
 
+import bpy
+import igl
 import numpy as np
 import pytest
+import trimesh
 
-bpy = pytest.importorskip("bpy")
-
-import igl  # noqa: E402
-import trimesh  # noqa: E402
-
-from datagen import conventions as cv  # noqa: E402
-from datagen import dataset as ds  # noqa: E402
-from datagen.blender import render as R  # noqa: E402
-from datagen.blender import scene as S  # noqa: E402
-from datagen.settings import RenderSettings  # noqa: E402
+from datagen import conventions as cv
+from datagen import dataset as ds
+from datagen.blender import render as R
+from datagen.blender import scene as S
+from datagen.settings import RenderSettings
 
 SETTINGS = RenderSettings(views=6, resolution=96, samples=16, n_points=3000, n_surface=3000, randomize_lights=True)
 FILES = ("params.json", "mesh.ply", "cameras.json", "points.npz", "pointcloud.npz")
@@ -67,7 +65,10 @@ def _closest(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.
 def test_record_and_files(rendered, name) -> None:
     path, rec = rendered[name]
     assert rec["status"] == "complete" and rec["views"] == SETTINGS.views
-    assert set(rec["sha256"]) == set(FILES)
+    # Every file is hashed (images too), keyed by its relative path; nothing else is in the folder.
+    on_disk = {p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file()}
+    views = [f"{sub}/{i:06d}.{ext}" for i in range(SETTINGS.views) for sub, ext in (("rgb", "png"), ("depth", "exr"), ("normal", "exr"))]
+    assert set(rec["sha256"]) == on_disk == set(FILES) | set(views)
     for f, digest in rec["sha256"].items():
         assert ds.sha256_file(path / f) == digest
     assert set(rec["timings"]) == {"build", "render", "supervision", "write"}
