@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from datagen import conventions as cv
 from datagen.bundle import bundle_json, is_bundle_dir, write_bundle_json
 from datagen.dataset import (
     Dataset,
@@ -48,7 +49,7 @@ def to_world(mesh: Any, loc: np.ndarray, scale: float) -> Any:
     """A copy of a canonical-frame ``trimesh.Trimesh`` in the world frame (x * scale + loc)."""
     import trimesh
 
-    vertices = np.asarray(mesh.vertices, dtype=np.float64) * float(scale) + np.asarray(loc, dtype=np.float64)
+    vertices = cv.canonical_to_world(np.asarray(mesh.vertices, dtype=np.float64), loc, scale)
     return trimesh.Trimesh(vertices=vertices, faces=np.asarray(mesh.faces), process=False)
 
 
@@ -80,8 +81,9 @@ def render_preview(
     from core.texture import rasterize_mesh, shade_flat
 
     view: View = instance.views()[view_index]
-    raster = rasterize_mesh(world_mesh.vertices, world_mesh.faces, view.K, view.c2w, view.width,
-                            view.height)
+    raster = rasterize_mesh(
+        world_mesh.vertices, world_mesh.faces, view.K, view.c2w, view.width, view.height
+    )
     render = shade_flat(world_mesh.vertices, world_mesh.faces, raster, view.c2w)
     if view.rgb is not None:
         gt = composite(instance.load_rgba(view_index))
@@ -92,14 +94,19 @@ def render_preview(
     return _upscale(np.clip(np.round(both * 255), 0, 255).astype(np.uint8), min_size)
 
 
-def image_preview(views: dict[str, np.ndarray], instance: Instance, min_size: int = 256) -> np.ndarray:
+def image_preview(
+    views: dict[str, np.ndarray], instance: Instance, min_size: int = 256
+) -> np.ndarray:
     """(H, 2W + gap, 3) uint8: the first rendered view beside its ground truth (when the view is
     named after a view index of the instance; grey otherwise)."""
     name = sorted(views)[0]
     img = np.clip(np.asarray(views[name], dtype=np.float64), 0.0, 1.0)
     n = len(instance.views())
-    gt = (composite(instance.load_rgba(int(name))) if name.isdigit() and int(name) < n
-          and instance.views()[int(name)].rgb is not None else np.full_like(img, 0.5))
+    gt = (
+        composite(instance.load_rgba(int(name)))
+        if name.isdigit() and int(name) < n and instance.views()[int(name)].rgb is not None
+        else np.full_like(img, 0.5)
+    )
     if gt.shape != img.shape:
         gt = np.full_like(img, 0.5)
     gap = np.ones((img.shape[0], max(2, img.shape[1] // 32), 3))
@@ -174,7 +181,9 @@ def write_bundle(
             files["mesh"] = MESH
         write_cameras(tmp / CAMERAS, source_views(instance), extra={"source_instance": instance.id})
         if instance.views() and world is not None:
-            atomic_write_bytes(tmp / PREVIEW, png_bytes(render_preview(world, instance, preview_view)))
+            atomic_write_bytes(
+                tmp / PREVIEW, png_bytes(render_preview(world, instance, preview_view))
+            )
             files["preview"] = PREVIEW
         elif views:
             atomic_write_bytes(tmp / PREVIEW, png_bytes(image_preview(views, instance)))
@@ -238,10 +247,15 @@ def write_textured_bundle(
     out_dir = check_bundle_out(out_dir, dataset)
     instance_id = bundle.source.get("instance")
     if not instance_id:
-        raise DatasetError(bundle.root / "bundle.json", "source.instance is missing; cannot find the views")
+        raise DatasetError(
+            bundle.root / "bundle.json", "source.instance is missing; cannot find the views"
+        )
     instance = dataset.instance(instance_id)
     if bundle.mesh_path is None:
-        raise DatasetError(bundle.root / "bundle.json", "the bundle has no mesh (its method renders images); nothing to texture")
+        raise DatasetError(
+            bundle.root / "bundle.json",
+            "the bundle has no mesh (its method renders images); nothing to texture",
+        )
     try:
         mesh = trimesh.load(bundle.mesh_path, process=False, force="mesh")
     except Exception as e:
@@ -255,9 +269,15 @@ def write_textured_bundle(
         raise DatasetError(instance.path("cameras.json"), "no view has an rgb image to bake from")
     if progress:
         progress(1, 3, f"unwrapping and baking {len(mesh.faces)} faces")
-    textured = texture_mesh(mesh.vertices, mesh.faces, images, max_faces=max_faces,
-                            size=texture_size, depth_tolerance_px=depth_tolerance_px,
-                            visibility=visibility)
+    textured = texture_mesh(
+        mesh.vertices,
+        mesh.faces,
+        images,
+        max_faces=max_faces,
+        size=texture_size,
+        depth_tolerance_px=depth_tolerance_px,
+        visibility=visibility,
+    )
     # Read everything the new bundle copies before writing: out_dir may be the source bundle.
     kept = {k: rel for k, rel in bundle.files.items() if k not in TEXTURED_KEYS}
     data = {rel: bundle.file(k).read_bytes() for k, rel in kept.items()}
@@ -267,17 +287,19 @@ def write_textured_bundle(
         files = {**kept, **write_textured(textured.mesh, textured.bake.texture, tmp)}
         doc = dict(bundle.doc)
         doc["files"] = files
-        doc["texture"] = json_safe({
-            "faces_in": textured.faces_in,
-            "faces": len(textured.mesh.faces),
-            "texture_size": texture_size,
-            "views": len(images),
-            "views_used": textured.bake.views_used,
-            "coverage": textured.bake.stats.get("coverage"),
-            "seconds": textured.seconds,
-            "depth_tolerance_px": depth_tolerance_px,
-            "visibility": visibility,
-        })
+        doc["texture"] = json_safe(
+            {
+                "faces_in": textured.faces_in,
+                "faces": len(textured.mesh.faces),
+                "texture_size": texture_size,
+                "views": len(images),
+                "views_used": textured.bake.views_used,
+                "coverage": textured.bake.stats.get("coverage"),
+                "seconds": textured.seconds,
+                "depth_tolerance_px": depth_tolerance_px,
+                "visibility": visibility,
+            }
+        )
         doc["versions"] = versions(("xatlas", "fast_simplification"))
         write_bundle_json(tmp, doc)
     if progress:

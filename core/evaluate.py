@@ -39,18 +39,9 @@ EVAL_KIND = "neural-scenes-evaluation"
 
 
 def instance_frame(instance: Instance) -> tuple[np.ndarray, float]:
-    """(loc (3,), scale) with world = canonical * scale + loc, from whichever of pointcloud.npz
-    and points.npz the instance has (an instance rendered from a Blender selection has no
-    points.npz: occupancy needs a watertight mesh)."""
-    frame = getattr(instance, "frame", None)
-    if callable(frame):
-        loc, scale = frame()
-        return np.asarray(loc, dtype=np.float64).reshape(3), float(scale)
-    for name, load in (("pointcloud.npz", instance.load_pointcloud), ("points.npz", instance.load_points)):
-        if instance.path(name).is_file():
-            data = load()
-            return np.asarray(data.loc, dtype=np.float64).reshape(3), float(data.scale)
-    raise DatasetError(instance.root, "has neither pointcloud.npz nor points.npz: no canonical frame")
+    """(loc (3,), scale) with world = canonical * scale + loc (``Instance.frame``: pointcloud.npz,
+    else points.npz, which an instance rendered from a Blender selection lacks)."""
+    return instance.frame()
 
 
 def _check_views(instance: Instance) -> None:
@@ -89,14 +80,16 @@ def check_inputs(instances: Sequence[Instance], inputs: Sequence[str], what: str
 # Scores
 
 
-def mesh_scores(mesh: Any, instance: Instance, n_samples: int = 100_000, seed: int = 0) -> dict[str, Any]:
+def mesh_scores(
+    mesh: Any, instance: Instance, n_samples: int = 100_000, seed: int = 0
+) -> dict[str, Any]:
     """Chamfer-L1 (accuracy, completeness), normal consistency and F-scores of a canonical-frame
     mesh against the instance's pointcloud.npz, and IoU against its points.npz when it has one."""
     from core.metrics import mesh_iou, mesh_metrics
 
     cloud = instance.load_pointcloud()
     out: dict[str, Any] = {}
-    if instance.path("points.npz").is_file():
+    if instance.has("points.npz"):
         pts = instance.load_points()
         out["iou"] = float(mesh_iou(mesh, pts.points, pts.occupancies))
     out.update(mesh_metrics(mesh, cloud.points, cloud.normals, n_samples=n_samples, seed=seed))
@@ -121,28 +114,51 @@ def image_scores(views: dict[str, Any], instance: Instance) -> dict[str, Any]:
             raise ValueError(f"rendered view {name} is {img.shape}, the ground truth {gt.shape}")
         scores.append((psnr(img, gt), ssim(img, gt)))
     if not scores:
-        raise ValueError(f"{instance.id}: no rendered view is named after a view index (0 to {n - 1})")
-    return {"psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores])),
-            "views_scored": len(scores)}
+        raise ValueError(
+            f"{instance.id}: no rendered view is named after a view index (0 to {n - 1})"
+        )
+    return {
+        "psnr": float(np.mean([s[0] for s in scores])),
+        "ssim": float(np.mean([s[1] for s in scores])),
+        "views_scored": len(scores),
+    }
 
 
 # ----------------------------------------------------------------------------------------------
 # Reconstruction
 
 
-def reconstruct_one(trained: Any, instance: Instance, config: Any, options: Any, *,
-                    with_metrics: bool = True, n_samples: int = 100_000) -> tuple[Any, dict[str, Any]]:
+def reconstruct_one(
+    trained: Any,
+    instance: Instance,
+    config: Any,
+    options: Any,
+    *,
+    with_metrics: bool = True,
+    n_samples: int = 100_000,
+) -> tuple[Any, dict[str, Any]]:
     """(Reconstruction, metrics) of one instance with a loaded model (``core.trainer.TrainedModel``)."""
     spec = trained.spec
     rec = spec.reconstruct(trained.model, instance, config, options, trained.device)
     if "mesh" in spec.produces and rec.mesh is None:
-        raise ValueError(f"method {spec.name!r} produces a mesh but returned none for {instance.id}")
+        raise ValueError(
+            f"method {spec.name!r} produces a mesh but returned none for {instance.id}"
+        )
     metrics = spec.evaluate(instance, rec, n_samples) if with_metrics else {}
     return rec, metrics
 
 
-def bundle_for(trained: Any, dataset: Dataset, instance: Instance, rec: Any, metrics: dict[str, Any],
-               config: Any, options: Any, out: Path, preview_view: int = 0) -> Path:
+def bundle_for(
+    trained: Any,
+    dataset: Dataset,
+    instance: Instance,
+    rec: Any,
+    metrics: dict[str, Any],
+    config: Any,
+    options: Any,
+    out: Path,
+    preview_view: int = 0,
+) -> Path:
     """Write one reconstruction bundle (``core.bundle.write_bundle``) with full provenance."""
     from core.bundle import write_bundle
     from core.registry import config_to_dict
@@ -155,17 +171,25 @@ def bundle_for(trained: Any, dataset: Dataset, instance: Instance, rec: Any, met
         instance=instance,
         mesh=rec.mesh,
         metrics=metrics,
-        config={"method": config_to_dict(config), "options": config_to_dict(options), "train": train_cfg},
+        config={
+            "method": config_to_dict(config),
+            "options": config_to_dict(options),
+            "train": train_cfg,
+        },
         seed=train_cfg.get("seed"),
         extras=rec.extras,
-        source={"checkpoint": str(Path(trained.path).resolve()),
-                "checkpoint_iteration": int(trained.checkpoint["iteration"])},
+        source={
+            "checkpoint": str(Path(trained.path).resolve()),
+            "checkpoint_iteration": int(trained.checkpoint["iteration"]),
+        },
         views=rec.views,
         preview_view=preview_view,
     )
 
 
-def bundle_targets(out: Path, dataset: Dataset, instances: Sequence[Instance], single: bool) -> list[Path]:
+def bundle_targets(
+    out: Path, dataset: Dataset, instances: Sequence[Instance], single: bool
+) -> list[Path]:
     """Where each instance's bundle goes, each checked now: a new or empty folder or a bundle of
     ours, outside the dataset, and (for several instances) ``OUT/<class>/<instance>``."""
     from core.bundle import check_bundle_out
@@ -180,8 +204,13 @@ def bundle_targets(out: Path, dataset: Dataset, instances: Sequence[Instance], s
     return targets
 
 
-def prepare(trained: Any, instances: Sequence[Instance], config: Any, options: Any,
-            preview_view: int | None = None) -> None:
+def prepare(
+    trained: Any,
+    instances: Sequence[Instance],
+    config: Any,
+    options: Any,
+    preview_view: int | None = None,
+) -> None:
     """Every check before reconstructing ``instances``: the method's settings, the inputs it
     declares, and that ``preview_view`` exists."""
     spec = trained.spec
@@ -191,28 +220,44 @@ def prepare(trained: Any, instances: Sequence[Instance], config: Any, options: A
         instance_frame(inst)
         views = inst.views()
         if preview_view is not None and views and preview_view >= len(views):
-            raise DatasetError(inst.path(CAMERAS), f"has {len(views)} views; --preview-view "
-                               f"{preview_view} does not exist (0 to {len(views) - 1})")
+            raise DatasetError(
+                inst.path(CAMERAS),
+                f"has {len(views)} views; --preview-view "
+                f"{preview_view} does not exist (0 to {len(views) - 1})",
+            )
 
 
 def reconstruct_instances(
-    trained: Any, dataset: Dataset, instances: Sequence[Instance], targets: Sequence[Path],
-    config: Any, options: Any, *, with_metrics: bool = True, n_samples: int = 100_000,
-    preview_view: int = 0, progress: ProgressFn | None = None,
+    trained: Any,
+    dataset: Dataset,
+    instances: Sequence[Instance],
+    targets: Sequence[Path],
+    config: Any,
+    options: Any,
+    *,
+    with_metrics: bool = True,
+    n_samples: int = 100_000,
+    preview_view: int = 0,
+    progress: ProgressFn | None = None,
     report: Callable[[str], None] | None = None,
 ) -> list[tuple[Path, dict[str, Any]]]:
     """Reconstruct each instance into its bundle folder (checked with :func:`bundle_targets` and
     :func:`prepare` by the caller); returns (bundle, metrics) per instance."""
     written = []
     for k, (inst, target) in enumerate(zip(instances, targets, strict=True)):
-        rec, metrics = reconstruct_one(trained, inst, config, options, with_metrics=with_metrics,
-                                       n_samples=n_samples)
+        rec, metrics = reconstruct_one(
+            trained, inst, config, options, with_metrics=with_metrics, n_samples=n_samples
+        )
         bundle_for(trained, dataset, inst, rec, metrics, config, options, target, preview_view)
         note = "".join(f" {k2} {metrics[k2]:.3f}" for k2 in ("iou", "psnr") if k2 in metrics)
         if progress:
             progress(k + 1, len(instances), f"reconstructed {inst.id}{note}")
         if report:
-            what = f"{len(rec.mesh.faces)} faces" if rec.mesh is not None else f"{len(rec.views)} views"
+            what = (
+                f"{len(rec.mesh.faces)} faces"
+                if rec.mesh is not None
+                else f"{len(rec.views)} views"
+            )
             report(f"{inst.id}: {what}{note} -> {target}")
         written.append((target, metrics))
     return written
@@ -237,7 +282,9 @@ IMAGE_COLUMNS = (("psnr", "PSNR (dB)"), ("ssim", "SSIM"))
 
 
 def eval_columns(produces: Sequence[str]) -> tuple[tuple[str, str], ...]:
-    return (MESH_COLUMNS if "mesh" in produces else ()) + (IMAGE_COLUMNS if "images" in produces else ())
+    return (MESH_COLUMNS if "mesh" in produces else ()) + (
+        IMAGE_COLUMNS if "images" in produces else ()
+    )
 
 
 def is_evaluation(out: Path) -> bool:
@@ -259,18 +306,30 @@ def check_eval_out(out: Path, dataset: Dataset) -> None:
     check_replaceable(out, lambda _: True, "evaluation", inputs=(dataset.root,))
     present = [n for n in ("metrics.json", "metrics.md") if (out / n).exists()]
     if present and not is_evaluation(out):
-        raise OutputError(out / present[0], "exists and is not an evaluation this command wrote; "
-                          "refusing to replace it: choose another --out")
+        raise OutputError(
+            out / present[0],
+            "exists and is not an evaluation this command wrote; "
+            "refusing to replace it: choose another --out",
+        )
 
 
 def _mean_of(rows: list[dict[str, Any]]) -> dict[str, float | None]:
     """Per-key mean of the numeric (not bool, not None) values of ``rows``."""
-    keys = sorted({k for m in rows for k, v in m.items()
-                   if isinstance(v, (int, float)) and not isinstance(v, bool)})
+    keys = sorted(
+        {
+            k
+            for m in rows
+            for k, v in m.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool)
+        }
+    )
     out: dict[str, float | None] = {}
     for key in keys:
-        vals = [m[key] for m in rows
-                if isinstance(m.get(key), (int, float)) and not isinstance(m.get(key), bool)]
+        vals = [
+            m[key]
+            for m in rows
+            if isinstance(m.get(key), (int, float)) and not isinstance(m.get(key), bool)
+        ]
         out[key] = float(np.mean(vals)) if vals else None
     return out
 
@@ -282,12 +341,17 @@ def summarise(per: dict[str, dict[str, Any]]) -> dict[str, Any]:
     dominate the Chamfer mean (sqrt(3) against a few hundredths), so the two are never mixed."""
     rows = list(per.values())
     kept = [m for m in rows if not m.get("empty_mesh")]
-    return {"mean": _mean_of(kept), "mean_penalised": _mean_of(rows),
-            "n_empty": len(rows) - len(kept), "n_instances": len(rows)}
+    return {
+        "mean": _mean_of(kept),
+        "mean_penalised": _mean_of(rows),
+        "n_empty": len(rows) - len(kept),
+        "n_instances": len(rows),
+    }
 
 
 def metrics_markdown(doc: dict[str, Any]) -> str:
     """metrics.md: one row per instance, the mean over non-empty meshes and the penalised mean."""
+
     def cell(v: Any) -> str:
         return "n/a" if v is None else f"{v:.4f}"
 
@@ -296,16 +360,23 @@ def metrics_markdown(doc: dict[str, Any]) -> str:
     rule = "|---|" + "---:|" * len(columns)
     rows = [
         f"| {iid}{' (empty)' if m.get('empty_mesh') else ''} | "
-        + " | ".join(cell(m.get(k)) for k, _ in columns) + " |"
+        + " | ".join(cell(m.get(k)) for k, _ in columns)
+        + " |"
         for iid, m in doc["instances"].items()
     ]
     n, n_empty = len(doc["instances"]), doc.get("n_empty", 0)
     means = doc.get("mean_penalised", doc["mean"])
-    rows.append(f"| **mean** ({n - n_empty} non-empty) | "
-                + " | ".join(cell(doc["mean"].get(k)) for k, _ in columns) + " |")
+    rows.append(
+        f"| **mean** ({n - n_empty} non-empty) | "
+        + " | ".join(cell(doc["mean"].get(k)) for k, _ in columns)
+        + " |"
+    )
     if n_empty or "mesh" in doc.get("produces", ("mesh",)):
-        rows.append(f"| penalised mean (all {n}) | "
-                    + " | ".join(cell(means.get(k)) for k, _ in columns) + " |")
+        rows.append(
+            f"| penalised mean (all {n}) | "
+            + " | ".join(cell(means.get(k)) for k, _ in columns)
+            + " |"
+        )
     notes = []
     if "mesh" in doc.get("produces", ("mesh",)):
         notes.append(
@@ -316,20 +387,34 @@ def metrics_markdown(doc: dict[str, Any]) -> str:
         )
     if "images" in doc.get("produces", ()):
         notes.append("PSNR and SSIM against the held-out ground-truth views composited on white.")
-    return "\n".join([
-        f"# {doc['method']} on {doc['split']} ({n} instances, {n_empty} empty)",
-        "",
-        f"Checkpoint `{doc['checkpoint']}` (iteration {doc['checkpoint_iteration']}), dataset "
-        f"`{doc['dataset']}`. " + " ".join(notes),
-        "",
-        head, rule, *rows, "",
-    ])
+    return "\n".join(
+        [
+            f"# {doc['method']} on {doc['split']} ({n} instances, {n_empty} empty)",
+            "",
+            f"Checkpoint `{doc['checkpoint']}` (iteration {doc['checkpoint_iteration']}), dataset "
+            f"`{doc['dataset']}`. " + " ".join(notes),
+            "",
+            head,
+            rule,
+            *rows,
+            "",
+        ]
+    )
 
 
 def evaluate_instances(
-    trained: Any, dataset: Dataset, instances: Sequence[Instance], split: str, config: Any,
-    options: Any, out: Path, *, n_samples: int = 100_000, bundles: bool = False,
-    checkpoint: str | Path | None = None, progress: ProgressFn | None = None,
+    trained: Any,
+    dataset: Dataset,
+    instances: Sequence[Instance],
+    split: str,
+    config: Any,
+    options: Any,
+    out: Path,
+    *,
+    n_samples: int = 100_000,
+    bundles: bool = False,
+    checkpoint: str | Path | None = None,
+    progress: ProgressFn | None = None,
 ) -> dict[str, Any]:
     """Reconstruct and score every instance, write ``out/metrics.json`` and ``out/metrics.md``
     (and, with ``bundles``, ``out/bundles/<class>/<instance>``); returns the metrics document.
@@ -350,26 +435,32 @@ def evaluate_instances(
         metrics["seconds"] = time.perf_counter() - t0
         if rec.mesh is not None:
             metrics["faces"] = len(rec.mesh.faces)
-        per[inst.id] = json_safe({**metrics, **{f"reconstruction_{k2}": v for k2, v in rec.extras.items()}})
+        per[inst.id] = json_safe(
+            {**metrics, **{f"reconstruction_{k2}": v for k2, v in rec.extras.items()}}
+        )
         if targets is not None:
             bundle_for(trained, dataset, inst, rec, metrics, config, options, targets[k])
         if progress:
             note = "".join(f" {k2} {metrics[k2]:.3f}" for k2 in ("iou", "psnr") if k2 in metrics)
             progress(k + 1, len(instances), f"evaluated {inst.id}{note}")
-    doc = json_safe({
-        "kind": EVAL_KIND,
-        "method": spec.name,
-        "produces": list(spec.produces),
-        "checkpoint": str(Path(checkpoint or trained.path).resolve()),
-        "checkpoint_iteration": int(trained.checkpoint["iteration"]),
-        "dataset": str(dataset.root.resolve()),
-        "split": split,
-        "config": {"method": config_to_dict(config), "options": config_to_dict(options)},
-        "n_samples": n_samples,
-        "instances": per,
-        **summarise(per),
-        "versions": versions(),
-    })
+    doc = json_safe(
+        {
+            "kind": EVAL_KIND,
+            "method": spec.name,
+            "produces": list(spec.produces),
+            "checkpoint": str(Path(checkpoint or trained.path).resolve()),
+            "checkpoint_iteration": int(trained.checkpoint["iteration"]),
+            "dataset": str(dataset.root.resolve()),
+            "split": split,
+            "config": {"method": config_to_dict(config), "options": config_to_dict(options)},
+            "n_samples": n_samples,
+            "instances": per,
+            **summarise(per),
+            "versions": versions(),
+        }
+    )
     atomic_write_bytes(out / "metrics.md", metrics_markdown(doc).encode())
-    atomic_write_bytes(out / "metrics.json", (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(
+        out / "metrics.json", (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode()
+    )
     return doc

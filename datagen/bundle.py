@@ -27,6 +27,7 @@ from .dataset import (
     View,
     _require,
     atomic_write_json,
+    check_conventions,
     read_cameras,
     read_json,
     resolve_inside,
@@ -52,7 +53,11 @@ class Bundle:
 
     def file(self, key: str) -> Path | None:
         rel = self.files.get(key)
-        return None if rel is None else resolve_inside(self.root, rel, self.root / BUNDLE, f"files[{key!r}]")
+        return (
+            None
+            if rel is None
+            else resolve_inside(self.root, rel, self.root / BUNDLE, f"files[{key!r}]")
+        )
 
     @property
     def mesh_path(self) -> Path | None:
@@ -61,7 +66,11 @@ class Bundle:
 
     def view_images(self) -> dict[str, Path]:
         """Rendered views, name -> file (``files`` keys ``view_<name>``)."""
-        return {k[len("view_"):]: self.root / rel for k, rel in self.files.items() if k.startswith("view_")}
+        return {
+            k[len("view_") :]: self.root / rel
+            for k, rel in self.files.items()
+            if k.startswith("view_")
+        }
 
     def views(self) -> list[View]:
         path = self.file("cameras")
@@ -130,7 +139,8 @@ def read_bundle(root: str | os.PathLike[str]) -> Bundle:
     version = _require(doc, "format_version", int, path)
     if version not in SUPPORTED_BUNDLE_VERSIONS:
         raise DatasetError(
-            path, f"format_version {version} is not supported (this reader knows {SUPPORTED_BUNDLE_VERSIONS})"
+            path,
+            f"format_version {version} is not supported (this reader knows {SUPPORTED_BUNDLE_VERSIONS})",
         )
     method = _require(doc, "method", str, path)
     files = _require(doc, "files", dict, path)
@@ -141,13 +151,12 @@ def read_bundle(root: str | os.PathLike[str]) -> Bundle:
             raise DatasetError(path, f"files[{key!r}] must be a relative path inside the bundle")
         resolve_inside(root, rel, path, f"files[{key!r}]")
         if not (root / rel).is_file():
-            raise DatasetError(root / rel, f"file is missing (listed as files[{key!r}] in {BUNDLE})")
+            raise DatasetError(
+                root / rel, f"file is missing (listed as files[{key!r}] in {BUNDLE})"
+            )
     if doc.get("frame", "world") != "world":
         raise DatasetError(path, f"frame {doc.get('frame')!r} is not supported (expected 'world')")
-    conv = doc.get("conventions", {})
-    for key, value in cv.CONVENTIONS.items():
-        if conv.get(key) != value:
-            raise DatasetError(path, f"conventions[{key!r}] is {conv.get(key)!r}, expected {value!r}")
+    check_conventions(doc, path)
     bundle = Bundle(
         root=root,
         method=method,
