@@ -68,7 +68,9 @@ def make_bundle(root: Path, faces: int, cameras: int) -> tuple[Path, int]:
         d /= np.linalg.norm(d)
         d[2] = abs(np.clip(d[2], -0.95, 0.95))
         eye = d / np.linalg.norm(d) * rng.uniform(1.6, 2.0)
-        views.append(View(K=K, c2w=cv.look_at(eye, np.zeros(3)), width=128, height=128, near=0.5, far=3.0))
+        views.append(
+            View(K=K, c2w=cv.look_at(eye, np.zeros(3)), width=128, height=128, near=0.5, far=3.0)
+        )
     write_cameras(root / "cameras.json", views)
     doc = bundle_json(
         method="bench", files={"mesh": "mesh.ply", "cameras": "cameras.json"}, source={}, config={},
@@ -109,7 +111,9 @@ def main() -> int:
             assert len(res.cameras) == args.cameras and len(res.meshes[0].data.polygons) == n_faces
 
         def cameras_only() -> None:
-            res = importers.import_bundle(bundle, bpy.context, importers.ImportOptions(import_mesh=False))
+            res = importers.import_bundle(
+                bundle, bpy.context, importers.ImportOptions(import_mesh=False)
+            )
             assert len(res.cameras) == args.cameras
 
         cases = {"PLY importer, mesh alone": mesh_alone, "import_bundle, mesh + cameras": whole_bundle,
@@ -125,7 +129,9 @@ def main() -> int:
                 best[name] = min(best[name], time.perf_counter() - t)
         bpy.ops.wm.read_homefile(use_empty=True)
 
-    print(f"bpy {bpy.app.version_string}; {n_faces:,} faces, {args.cameras:,} cameras; best of {args.repeat}")
+    print(
+        f"bpy {bpy.app.version_string}; {n_faces:,} faces, {args.cameras:,} cameras; best of {args.repeat}"
+    )
     for name, t in best.items():
         print(f"  {name:32s} {t:8.3f} s")
     ratio = best["import_bundle, mesh + cameras"] / best["PLY importer, mesh alone"]

@@ -47,8 +47,11 @@ def trained_onet(config: ONetConfig, steps: int, device: torch.device) -> Callab
 
     for _ in range(steps):
         points = (1.1 * (torch.rand(8, 512, 3, generator=gen) - 0.5)).to(device)
-        batch = {"inputs": sphere_inputs(8), "points": points,
-                 "occ": (points.norm(dim=-1) < 0.35).float()}
+        batch = {
+            "inputs": sphere_inputs(8),
+            "points": points,
+            "occ": (points.norm(dim=-1) < 0.35).float(),
+        }
         opt.zero_grad()
         loss, stats = model.loss(batch)
         loss.backward()
@@ -75,19 +78,27 @@ def bench(name: str, fn: Callable, args: argparse.Namespace) -> None:
     for method in ("mise", "dense"):
         wrapped, spent = timed(fn)
         start = time.perf_counter()
-        mesh = extract_mesh(wrapped, method, args.resolution0, args.steps, args.threshold,
-                            batch=args.batch)
+        mesh = extract_mesh(
+            wrapped, method, args.resolution0, args.steps, args.threshold, batch=args.batch
+        )
         rows[method] = (time.perf_counter() - start, spent[0], mesh.metadata["n_evaluated"], mesh)
     cell = 1.1 / (args.resolution0 * 2**args.steps)
     v_m, v_d = rows["mise"][3].vertices, rows["dense"][3].vertices
-    gap = (max(cKDTree(v_d).query(v_m)[0].max(), cKDTree(v_m).query(v_d)[0].max()) / cell
-           if len(v_m) and len(v_d) else float("nan"))
+    gap = (
+        max(cKDTree(v_d).query(v_m)[0].max(), cKDTree(v_m).query(v_d)[0].max()) / cell
+        if len(v_m) and len(v_d)
+        else float("nan")
+    )
     for method, (sec, fn_sec, n_eval, mesh) in rows.items():
-        print(f"{name:>6} {method:>5}: {sec:8.3f} s  (in fn {fn_sec:8.3f} s)  "
-              f"{n_eval:>9} points  {len(mesh.faces):>7} faces")
+        print(
+            f"{name:>6} {method:>5}: {sec:8.3f} s  (in fn {fn_sec:8.3f} s)  "
+            f"{n_eval:>9} points  {len(mesh.faces):>7} faces"
+        )
     (s_m, _, n_m, _), (s_d, _, n_d, _) = rows["mise"], rows["dense"]
-    print(f"{name:>6} MISE/dense: seconds {s_m / s_d:.3f}, points {n_m / n_d:.3f}; "
-          f"speed-up {s_d / s_m:.1f}x; max vertex gap {gap:.3g} fine cells")
+    print(
+        f"{name:>6} MISE/dense: seconds {s_m / s_d:.3f}, points {n_m / n_d:.3f}; "
+        f"speed-up {s_d / s_m:.1f}x; max vertex gap {gap:.3g} fine cells"
+    )
 
 
 def main() -> None:
@@ -99,22 +110,32 @@ def main() -> None:
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--train-steps", type=int, default=100)
-    parser.add_argument("--paper-onet", action="store_true",
-                        help="c_dim 512, encoder 512, decoder 256 (default: 128 / 128 / 128)")
+    parser.add_argument(
+        "--paper-onet",
+        action="store_true",
+        help="c_dim 512, encoder 512, decoder 256 (default: 128 / 128 / 128)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     )
     effective = args.resolution0 * 2**args.steps
-    print(f"effective resolution {effective}^3 cells ({effective + 1}^3 lattice points), "
-          f"threshold {args.threshold}, device {device}, torch threads {args.threads}")
+    print(
+        f"effective resolution {effective}^3 cells ({effective + 1}^3 lattice points), "
+        f"threshold {args.threshold}, device {device}, torch threads {args.threads}"
+    )
     bench("torus", torus_occupancy, args)
-    config = ONetConfig() if args.paper_onet else ONetConfig(
-        model=ONetModelConfig(c_dim=128, encoder_hidden=128, decoder_hidden=128))
+    config = (
+        ONetConfig()
+        if args.paper_onet
+        else ONetConfig(model=ONetModelConfig(c_dim=128, encoder_hidden=128, decoder_hidden=128))
+    )
     config.extraction.eval_batch = args.batch
     m = config.model
-    print(f"ONet c_dim {m.c_dim}, encoder hidden {m.encoder_hidden}, decoder hidden {m.decoder_hidden}")
+    print(
+        f"ONet c_dim {m.c_dim}, encoder hidden {m.encoder_hidden}, decoder hidden {m.decoder_hidden}"
+    )
     bench("onet", trained_onet(config, args.train_steps, device), args)
 
 

@@ -63,8 +63,15 @@ def big_sphere() -> tuple:
     import trimesh
 
     mesh = trimesh.creation.icosphere(subdivisions=6, radius=0.5)  # 81,920 faces
-    return {"class": "sphere", "material": {"base_color": [0.6, 0.5, 0.4], "roughness": 0.5, "texture": "noise",
-                                            "texture_scale": 8.0}}, mesh
+    return {
+        "class": "sphere",
+        "material": {
+            "base_color": [0.6, 0.5, 0.4],
+            "roughness": 0.5,
+            "texture": "noise",
+            "texture_scale": 8.0,
+        },
+    }, mesh
 
 
 _OUT = None
@@ -126,14 +133,20 @@ def _plain_scene(settings: RenderSettings) -> tuple[object, object]:
     scene.render.use_compositing = False
     scene.render.use_sequencer = False
     shape = bench_shape()
-    obj = S.add_mesh_object("shape", shape.world_mesh.vertices, shape.world_mesh.faces, scene.collection)
-    obj.data.materials.append(material_from_params(shape.params["material"], texture=settings.texture))
+    obj = S.add_mesh_object(
+        "shape", shape.world_mesh.vertices, shape.world_mesh.faces, scene.collection
+    )
+    obj.data.materials.append(
+        material_from_params(shape.params["material"], texture=settings.texture)
+    )
     lighting = S.sample_lighting(R._rng(SEED, R.STREAM_LIGHTS))
     S.add_lights(lighting, scene.collection)
     S.setup_world(scene, lighting, settings.background)
     cam = new_camera("cam", scene.collection)
     scene.camera = cam
-    set_camera_K_c2w(cam, scene, intrinsics(settings), np.eye(4), settings.resolution, settings.resolution)
+    set_camera_K_c2w(
+        cam, scene, intrinsics(settings), np.eye(4), settings.resolution, settings.resolution
+    )
     return scene, cam
 
 
@@ -154,7 +167,9 @@ def _set_format(scene: object, multilayer: bool) -> None:
         im.color_depth = "8"
 
 
-def bench_plain_per_pass(settings: RenderSettings, poses: list[np.ndarray], out: Path) -> tuple[float, float]:
+def bench_plain_per_pass(
+    settings: RenderSettings, poses: list[np.ndarray], out: Path
+) -> tuple[float, float]:
     scene, cam = _plain_scene(settings)
     vl = scene.view_layers[0]
 
@@ -175,7 +190,9 @@ def bench_plain_per_pass(settings: RenderSettings, poses: list[np.ndarray], out:
     return len(poses) / (time.perf_counter() - t), len(poses) / (time.process_time() - c)
 
 
-def bench_plain_multilayer(settings: RenderSettings, poses: list[np.ndarray], out: Path) -> tuple[float, float]:
+def bench_plain_multilayer(
+    settings: RenderSettings, poses: list[np.ndarray], out: Path
+) -> tuple[float, float]:
     scene, cam = _plain_scene(settings)
 
     def one(i: int, c2w: np.ndarray) -> None:
@@ -191,30 +208,47 @@ def bench_plain_multilayer(settings: RenderSettings, poses: list[np.ndarray], ou
     return len(poses) / (time.perf_counter() - t), len(poses) / (time.process_time() - c)
 
 
-def run_throughput(label: str, settings: RenderSettings, poses: list[np.ndarray], rounds: int, tmp: Path) -> None:
-    results: dict[str, list[tuple[float, float]]] = {"ours": [], "plain-per-pass": [], "plain-multilayer": []}
+def run_throughput(
+    label: str, settings: RenderSettings, poses: list[np.ndarray], rounds: int, tmp: Path
+) -> None:
+    results: dict[str, list[tuple[float, float]]] = {
+        "ours": [],
+        "plain-per-pass": [],
+        "plain-multilayer": [],
+    }
     for rnd in range(rounds):
-        for name, fn in (("ours", bench_ours), ("plain-per-pass", bench_plain_per_pass),
-                         ("plain-multilayer", bench_plain_multilayer)):
+        for name, fn in (
+            ("ours", bench_ours),
+            ("plain-per-pass", bench_plain_per_pass),
+            ("plain-multilayer", bench_plain_multilayer),
+        ):
             out = tmp / f"{name}{rnd}"
             out.mkdir(parents=True)
             results[name].append(fn(settings, poses, out))
-    say(f"{label} views/s (RGB + depth + normals to files) per round, by wall clock and by process CPU time")
-    say("    (CPU-time rates are views per CPU-second of all render threads: less sensitive to other load)")
+    say(
+        f"{label} views/s (RGB + depth + normals to files) per round, by wall clock and by process CPU time"
+    )
+    say(
+        "    (CPU-time rates are views per CPU-second of all render threads: less sensitive to other load)"
+    )
     for name, vals in results.items():
         wall = "  ".join(f"{w:6.2f}" for w, _ in vals)
         cpu = "  ".join(f"{c:6.2f}" for _, c in vals)
         say(f"    {name:17s} wall {wall}   cpu {cpu}")
     for kind, k in (("wall", 0), ("cpu", 1)):
         best = {name: max(v[k] for v in vals) for name, vals in results.items()}
-        say(f"    {kind:4s} ratio (best of rounds): ours / plain-per-pass = {best['ours'] / best['plain-per-pass']:.2f}x, "
-            f"ours / plain-multilayer = {best['ours'] / best['plain-multilayer']:.2f}x")
+        say(
+            f"    {kind:4s} ratio (best of rounds): ours / plain-per-pass = {best['ours'] / best['plain-per-pass']:.2f}x, "
+            f"ours / plain-multilayer = {best['ours'] / best['plain-multilayer']:.2f}x"
+        )
 
 
 def bench_instances(settings: RenderSettings, n: int, tmp: Path) -> None:
     r = R.Renderer()
-    say(f"(b) whole instance, {settings.views} views {settings.resolution}^2 {settings.samples} spp, "
-          f"{settings.n_points} + {settings.n_surface} points:")
+    say(
+        f"(b) whole instance, {settings.views} views {settings.resolution}^2 {settings.samples} spp, "
+        f"{settings.n_points} + {settings.n_surface} points:"
+    )
     rss = []
     for k in range(n):
         out = tmp / f"inst{k}"
@@ -222,12 +256,16 @@ def bench_instances(settings: RenderSettings, n: int, tmp: Path) -> None:
         rec = r.render_instance(CLASS, SEED + k, settings, out)
         wall = time.perf_counter() - t
         tm = rec["timings"]
-        say(f"    seed {SEED + k}: wall {wall:.2f} s = build {tm['build']:.2f} + render {tm['render']:.2f} + "
-              f"supervision {tm['supervision']:.2f} + write {tm['write']:.2f}; "
-              f"wall / render = {wall / tm['render']:.2f}x")
+        say(
+            f"    seed {SEED + k}: wall {wall:.2f} s = build {tm['build']:.2f} + render {tm['render']:.2f} + "
+            f"supervision {tm['supervision']:.2f} + write {tm['write']:.2f}; "
+            f"wall / render = {wall / tm['render']:.2f}x"
+        )
         rss.append(rss_mb())
     r.close()
-    say(f"(c) RSS after each instance (MB): {', '.join(f'{x:.0f}' for x in rss)}; peak RSS {peak_rss_mb():.0f} MB")
+    say(
+        f"(c) RSS after each instance (MB): {', '.join(f'{x:.0f}' for x in rss)}; peak RSS {peak_rss_mb():.0f} MB"
+    )
 
 
 def bench_exactness(tmp: Path) -> None:
@@ -244,18 +282,28 @@ def bench_exactness(tmp: Path) -> None:
         mesh = inst.load_mesh()
         dists, angs, sil_angs = [], [], []
         for i, v in enumerate(inst.views()):
-            depth, normal, alpha = inst.load_depth(i), inst.load_normal(i), inst.load_rgba(i)[..., 3]
+            depth, normal, alpha = (
+                inst.load_depth(i),
+                inst.load_normal(i),
+                inst.load_rgba(i)[..., 3],
+            )
             fg = depth > 0
-            d2, face, _ = igl.point_mesh_squared_distance(cv.backproject(depth, v.K, v.c2w), mesh.vertices, mesh.faces)
-            ang = np.degrees(np.arccos(np.clip((normal[fg] * mesh.face_normals[face]).sum(-1), -1, 1)))
+            d2, face, _ = igl.point_mesh_squared_distance(
+                cv.backproject(depth, v.K, v.c2w), mesh.vertices, mesh.faces
+            )
+            ang = np.degrees(
+                np.arccos(np.clip((normal[fg] * mesh.face_normals[face]).sum(-1), -1, 1))
+            )
             dists.append(np.sqrt(d2))
             angs.append(ang)
             sil_angs.append(ang[alpha[fg] < 255])
         d, a, s = (np.concatenate(x) for x in (dists, angs, sil_angs))
         label = "image pass + 1-spp GT pass" if exact else "image pass only (16 spp)  "
-        say(f"    {label}: distance median {np.median(d):.1e} p99 {np.percentile(d, 99):.1e} max {d.max():.1e}; "
-              f"normal angle mean {a.mean():.3f} p99 {np.percentile(a, 99):.2f} max {a.max():.2f} deg; "
-              f"at silhouette pixels mean {s.mean():.2f} max {s.max():.2f} deg")
+        say(
+            f"    {label}: distance median {np.median(d):.1e} p99 {np.percentile(d, 99):.1e} max {d.max():.1e}; "
+            f"normal angle mean {a.mean():.3f} p99 {np.percentile(a, 99):.2f} max {a.max():.2f} deg; "
+            f"at silhouette pixels mean {s.mean():.2f} max {s.max():.2f} deg"
+        )
 
 
 def main() -> None:
@@ -264,23 +312,35 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=24)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--instances", type=int, default=4)
-    ap.add_argument("--big-views", type=int, default=12, help="views for the 82k-face run (0: skip)")
+    ap.add_argument(
+        "--big-views", type=int, default=12, help="views for the 82k-face run (0: skip)"
+    )
     args = ap.parse_args()
     silence_blender()
 
     settings = RenderSettings(views=args.views, resolution=128, samples=16)
     poses = sample_cameras(settings, R._rng(SEED, R.STREAM_CAMERAS))
-    say(f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}, {CLASS} seed {SEED}, "
-        f"{args.views} views at 128^2, 16 spp")
+    say(
+        f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}, {CLASS} seed {SEED}, "
+        f"{args.views} views at 128^2, 16 spp"
+    )
     with tempfile.TemporaryDirectory(prefix="ns-bench-render-") as tmp_s:
         tmp = Path(tmp_s)
         run_throughput("(a)", settings, poses, args.rounds, tmp)
         if args.big_views:
             SHAPE_OVERRIDE = big_sphere()
             big = RenderSettings(views=args.big_views, resolution=128, samples=16)
-            run_throughput("(a2) the same with an 81,920-face icosphere,", big, poses[: args.big_views], 1, tmp / "big")
+            run_throughput(
+                "(a2) the same with an 81,920-face icosphere,",
+                big,
+                poses[: args.big_views],
+                1,
+                tmp / "big",
+            )
             SHAPE_OVERRIDE = None
-        bench_instances(RenderSettings(views=args.views, resolution=128, samples=16), args.instances, tmp)
+        bench_instances(
+            RenderSettings(views=args.views, resolution=128, samples=16), args.instances, tmp
+        )
         bench_exactness(tmp)
     say(f"peak RSS at exit {peak_rss_mb():.0f} MB")
 

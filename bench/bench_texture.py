@@ -67,8 +67,16 @@ def _scores(render, test) -> tuple[list[float], list[float]]:
     return whole, fg
 
 
-def bench_one(vertices, faces, views, holdout: int, max_faces: int, size: int,
-              filter_width: float | None, variants=VARIANTS) -> dict:
+def bench_one(
+    vertices,
+    faces,
+    views,
+    holdout: int,
+    max_faces: int,
+    size: int,
+    filter_width: float | None,
+    variants=VARIANTS,
+) -> dict:
     """{variant: {"seconds", "whole", "fg" (lists per held-out view)}, "faces_in", "faces",
     stage seconds, "coverage", "views"} for one object."""
     train = [v for i, v in enumerate(views) if i % holdout != holdout - 1]
@@ -79,11 +87,17 @@ def bench_one(vertices, faces, views, holdout: int, max_faces: int, size: int,
     m = tm.mesh
 
     def textured(texture, supersample=SUPERSAMPLE, fw=filter_width):
-        return lambda v: render_textured_rgba(m.vertices, m.faces, m.uv, texture, v.K, v.c2w,
-                                              v.width, v.height, supersample, fw)
+        return lambda v: render_textured_rgba(
+            m.vertices, m.faces, m.uv, texture, v.K, v.c2w, v.width, v.height, supersample, fw
+        )
 
-    out: dict = {"faces_in": tm.faces_in, "faces": len(m.faces), **tm.seconds,
-                 "coverage": tm.bake.stats["coverage"], "views": len(train)}
+    out: dict = {
+        "faces_in": tm.faces_in,
+        "faces": len(m.faces),
+        **tm.seconds,
+        "coverage": tm.bake.stats["coverage"],
+        "views": len(train),
+    }
     for name in variants:
         t = time.perf_counter()
         if name == "texture":
@@ -104,8 +118,9 @@ def bench_one(vertices, faces, views, holdout: int, max_faces: int, size: int,
             sec = time.perf_counter() - t
 
             def render(v, v_=v_, f_=f_, colours=colours):
-                return render_vertex_colours_rgba(v_, f_, colours, v.K, v.c2w, v.width, v.height,
-                                                  SUPERSAMPLE, filter_width)
+                return render_vertex_colours_rgba(
+                    v_, f_, colours, v.K, v.c2w, v.width, v.height, SUPERSAMPLE, filter_width
+                )
         else:
             raise ValueError(name)
         whole, fg = _scores(render, test)
@@ -126,7 +141,9 @@ def unwrap_scaling(face_counts: list[int], resolution: int = 257) -> None:
         return 1 / (1 + np.exp(100 * np.minimum(box, ball)))
 
     mesh = extract_mesh(occupancy, method="dense", resolution=resolution)
-    print(f"\n### xatlas against face count (marching cubes at {resolution}^3: {len(mesh.faces)} faces)\n")
+    print(
+        f"\n### xatlas against face count (marching cubes at {resolution}^3: {len(mesh.faces)} faces)\n"
+    )
     print("| faces | decimate s | unwrap s |")
     print("|---:|---:|---:|")
     for n in face_counts:
@@ -142,30 +159,48 @@ def _fmt(xs: list[float]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("dataset", nargs="?", default=str(DEFAULT_DATASET))
     p.add_argument("--split", default="test", help="split to bench, or 'all' (default: test)")
     p.add_argument("--max-instances", type=int, default=4)
     p.add_argument("--max-faces", type=int, nargs="+", default=[20_000])
     p.add_argument("--texture-size", type=int, default=1024)
     p.add_argument("--holdout", type=int, default=4, help="hold out every N-th view (default 4)")
-    p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS),
-                   help="what to compare (default: all)")
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        choices=VARIANTS,
+        default=list(VARIANTS),
+        help="what to compare (default: all)",
+    )
     p.add_argument("--bundles", nargs="+", help="texture these reconstruction bundles instead")
-    p.add_argument("--subdivide", type=int, default=0,
-                   help="subdivide each mesh K times first (4^K faces, same surface), to time "
-                   "decimation and unwrapping on meshes as dense as marching-cubes output")
-    p.add_argument("--unwrap-scaling", type=int, nargs="*", metavar="FACES",
-                   help="also time xatlas on a marching-cubes mesh decimated to these face counts "
-                   "(default 5000 20000 80000 when given without values)")
+    p.add_argument(
+        "--subdivide",
+        type=int,
+        default=0,
+        help="subdivide each mesh K times first (4^K faces, same surface), to time "
+        "decimation and unwrapping on meshes as dense as marching-cubes output",
+    )
+    p.add_argument(
+        "--unwrap-scaling",
+        type=int,
+        nargs="*",
+        metavar="FACES",
+        help="also time xatlas on a marching-cubes mesh decimated to these face counts "
+        "(default 5000 20000 80000 when given without values)",
+    )
     args = p.parse_args(argv)
     if args.unwrap_scaling is not None:
         unwrap_scaling(args.unwrap_scaling or [5_000, 20_000, 80_000])
         if not Path(args.dataset).is_dir():
             return 0
     if not Path(args.dataset).is_dir():
-        print(f"error: {args.dataset}: no dataset (render one: python -m datagen render {args.dataset})",
-              file=sys.stderr)
+        print(
+            f"error: {args.dataset}: no dataset (render one: python -m datagen render {args.dataset})",
+            file=sys.stderr,
+        )
         return 1
     import trimesh
 
@@ -177,8 +212,9 @@ def main(argv: list[str] | None = None) -> int:
         for path in args.bundles:
             b = read_bundle(path)
             mesh = trimesh.load(b.mesh_path, process=False, force="mesh")
-            objects.append((f"{b.method}:{b.source['instance']}", mesh,
-                            dataset.instance(b.source["instance"])))
+            objects.append(
+                (f"{b.method}:{b.source['instance']}", mesh, dataset.instance(b.source["instance"]))
+            )
     else:
         split = None if args.split == "all" else args.split
         for inst in dataset.instances(split)[: args.max_instances]:
@@ -186,13 +222,20 @@ def main(argv: list[str] | None = None) -> int:
             objects.append((inst.id, to_world(inst.load_mesh(), pts.loc, pts.scale), inst))
     variants = ["texture", *[v for v in args.variants if v != "texture"]]
     s = dataset.settings
-    print(f"## Textured export on `{args.dataset}` ({'bundles' if args.bundles else 'ground-truth meshes'}, "
-          f"{s.get('resolution')} px, {s.get('samples')} spp, lights "
-          f"{'randomised' if s.get('randomize_lights') else 'default'}, texture {s.get('texture')}; "
-          f"{args.texture_size}^2 atlas, every {args.holdout}th view held out"
-          + (f", meshes subdivided {args.subdivide}x" if args.subdivide else "") + ")\n")
-    print("PSNR in dB against the held-out images on white: mean over the held-out views (worst).\n")
-    print("| object | faces in | max faces | faces | variant | seconds | coverage | whole-image PSNR | foreground PSNR |")
+    print(
+        f"## Textured export on `{args.dataset}` ({'bundles' if args.bundles else 'ground-truth meshes'}, "
+        f"{s.get('resolution')} px, {s.get('samples')} spp, lights "
+        f"{'randomised' if s.get('randomize_lights') else 'default'}, texture {s.get('texture')}; "
+        f"{args.texture_size}^2 atlas, every {args.holdout}th view held out"
+        + (f", meshes subdivided {args.subdivide}x" if args.subdivide else "")
+        + ")\n"
+    )
+    print(
+        "PSNR in dB against the held-out images on white: mean over the held-out views (worst).\n"
+    )
+    print(
+        "| object | faces in | max faces | faces | variant | seconds | coverage | whole-image PSNR | foreground PSNR |"
+    )
     print("|---|---:|---:|---:|---|---:|---:|---:|---:|")
     results: dict[int, list[dict]] = {}
     for name, mesh, inst in objects:
@@ -201,22 +244,32 @@ def main(argv: list[str] | None = None) -> int:
         views = load_view_images(inst)
         fw = view_filter_width(inst)
         for mf in args.max_faces:
-            r = bench_one(mesh.vertices, mesh.faces, views, args.holdout, mf, args.texture_size,
-                          fw, variants)
+            r = bench_one(
+                mesh.vertices, mesh.faces, views, args.holdout, mf, args.texture_size, fw, variants
+            )
             results.setdefault(mf, []).append(r)
             for k, var in enumerate(variants):
                 x = r[var]
-                head = (f"| {name} | {r['faces_in']} | {mf} | {r['faces']} " if k == 0
-                        else "| | | | ")
+                head = (
+                    f"| {name} | {r['faces_in']} | {mf} | {r['faces']} " if k == 0 else "| | | | "
+                )
                 cov = f"{r['coverage']:.3f}" if k == 0 else ""
-                print(f"{head}| {var} | {x['seconds']:.2f} | {cov} | {_fmt(x['whole'])} | "
-                      f"{_fmt(x['fg'])} |", flush=True)
-            print(f"<!-- {name}: decimate {r['decimate']:.2f} s, unwrap {r['unwrap']:.2f} s, "
-                  f"bake {r['bake']:.2f} s, {r['views']} views -->", flush=True)
+                print(
+                    f"{head}| {var} | {x['seconds']:.2f} | {cov} | {_fmt(x['whole'])} | "
+                    f"{_fmt(x['fg'])} |",
+                    flush=True,
+                )
+            print(
+                f"<!-- {name}: decimate {r['decimate']:.2f} s, unwrap {r['unwrap']:.2f} s, "
+                f"bake {r['bake']:.2f} s, {r['views']} views -->",
+                flush=True,
+            )
     for mf, rs in results.items():
         n_views = sum(len(r["texture"]["whole"]) for r in rs)
         print(f"\n### Means over {len(rs)} objects, {n_views} held-out views (max faces {mf})\n")
-        print("| variant | s per object | s ratio | whole PSNR | Δ whole dB | MSE ratio | foreground PSNR | Δ fg dB | fg MSE ratio |")
+        print(
+            "| variant | s per object | s ratio | whole PSNR | Δ whole dB | MSE ratio | foreground PSNR | Δ fg dB | fg MSE ratio |"
+        )
         print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
         base = {k: np.mean([x for r in rs for x in r["texture"][k]]) for k in ("whole", "fg")}
         base_s = np.mean([r["texture"]["seconds"] for r in rs])
@@ -225,10 +278,14 @@ def main(argv: list[str] | None = None) -> int:
             w = np.mean([x for r in rs for x in r[var]["whole"]])
             f = np.mean([x for r in rs for x in r[var]["fg"]])
             dw, df = w - base["whole"], f - base["fg"]
-            print(f"| {var} | {sec:.2f} | {sec / base_s:.2f} | {w:.2f} | {dw:+.2f} | "
-                  f"{10 ** (-dw / 10):.2f} | {f:.2f} | {df:+.2f} | {10 ** (-df / 10):.2f} |")
-        print("\nMSE ratio: the variant's mean squared error over the texture's (from the mean PSNRs); "
-              "s ratio: its seconds over the texture's.")
+            print(
+                f"| {var} | {sec:.2f} | {sec / base_s:.2f} | {w:.2f} | {dw:+.2f} | "
+                f"{10 ** (-dw / 10):.2f} | {f:.2f} | {df:+.2f} | {10 ** (-df / 10):.2f} |"
+            )
+        print(
+            "\nMSE ratio: the variant's mean squared error over the texture's (from the mean PSNRs); "
+            "s ratio: its seconds over the texture's."
+        )
     return 0
 
 

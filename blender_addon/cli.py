@@ -40,7 +40,9 @@ def load_from_tree(root: Path = EXTENSION_ROOT) -> ModuleType:
 
     if EXT_ID in sys.modules:
         return importlib.import_module(f"{EXT_ID}.blender_addon")
-    spec = importlib.util.spec_from_file_location(EXT_ID, root / "__init__.py", submodule_search_locations=[str(root)])
+    spec = importlib.util.spec_from_file_location(
+        EXT_ID, root / "__init__.py", submodule_search_locations=[str(root)]
+    )
     if spec is None or spec.loader is None:
         raise SystemExit(f"{root}: not an extension folder (no __init__.py)")
     mod = importlib.util.module_from_spec(spec)
@@ -56,14 +58,18 @@ def load_from_zip(zip_path: Path, repo: str = "user_default") -> ModuleType:
         os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="ns-blender-user-")
     import bpy
 
-    result = bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo=repo, enable_on_install=True)
+    result = bpy.ops.extensions.package_install_files(
+        filepath=str(zip_path), repo=repo, enable_on_install=True
+    )
     if "FINISHED" not in result:
         raise SystemExit(f"{zip_path}: installing the extension failed ({result})")
     return importlib.import_module(f"bl_ext.{repo}.{EXT_ID}.blender_addon")
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="blender_addon/cli.py", description="Neural Scenes add-on, headless")
+    p = argparse.ArgumentParser(
+        prog="blender_addon/cli.py", description="Neural Scenes add-on, headless"
+    )
     p.add_argument("--zip", type=Path, help="install this built extension zip first and use it")
     p.add_argument("command", choices=["export-scene"])
     p.add_argument("args", nargs=argparse.REMAINDER)

@@ -100,7 +100,9 @@ def image_size(path: Path) -> tuple[int, int]:
         raise InputError(path, f"cannot read the image ({e})") from None
     except struct.error:
         pass
-    raise InputError(path, "not a PNG or JPEG image (give w and h in the file to use other formats)")
+    raise InputError(
+        path, "not a PNG or JPEG image (give w and h in the file to use other formats)"
+    )
 
 
 #: Blender's hard limits on what a view needs (RenderSettings.resolution_x/y, pixel_aspect_x/y;
@@ -114,7 +116,9 @@ MIN_LENS_MM = 1.0
 
 def check_resolution(width: int, height: int, source: Path, where: str = "") -> None:
     """Refuse a view size Blender's render resolution cannot hold, naming ``source``."""
-    if not (MIN_RESOLUTION <= width <= MAX_RESOLUTION and MIN_RESOLUTION <= height <= MAX_RESOLUTION):
+    if not (
+        MIN_RESOLUTION <= width <= MAX_RESOLUTION and MIN_RESOLUTION <= height <= MAX_RESOLUTION
+    ):
         raise InputError(
             source,
             f"{where}image size {width} x {height} is outside Blender's render resolution limits "
@@ -122,13 +126,16 @@ def check_resolution(width: int, height: int, source: Path, where: str = "") -> 
         )
 
 
-def check_blender_camera(K: np.ndarray, width: int, height: int, source: Path, where: str = "") -> None:
+def check_blender_camera(
+    K: np.ndarray, width: int, height: int, source: Path, where: str = ""
+) -> None:
     """Refuse a view whose exact Blender camera lies outside Blender's limits (see above)."""
     check_resolution(width, height, source, where)
     bc = cv.K_to_blender(K, width, height)
     if max(bc.pixel_aspect_x, bc.pixel_aspect_y) > MAX_PIXEL_ASPECT:
         raise InputError(
-            source, f"{where}fx / fy = {K[0, 0] / K[1, 1]:g} needs a pixel aspect over Blender's limit {MAX_PIXEL_ASPECT:g}"
+            source,
+            f"{where}fx / fy = {K[0, 0] / K[1, 1]:g} needs a pixel aspect over Blender's limit {MAX_PIXEL_ASPECT:g}",
         )
     if bc.lens < MIN_LENS_MM:
         raise InputError(
@@ -178,7 +185,9 @@ def read_ply_header(path: Path) -> tuple[str, list[PlyElement], int]:
     end = head.find(b"end_header")
     newline = head.find(b"\n", end)
     if not head.startswith(b"ply") or end < 0 or newline < 0:
-        raise InputError(path, "not a PLY file (no 'ply' magic or no 'end_header' line in its first 64 KiB)")
+        raise InputError(
+            path, "not a PLY file (no 'ply' magic or no 'end_header' line in its first 64 KiB)"
+        )
     try:
         lines = head[:end].decode("ascii").splitlines()
     except UnicodeDecodeError:
@@ -203,7 +212,9 @@ def read_ply_header(path: Path) -> tuple[str, list[PlyElement], int]:
         else:
             raise InputError(path, f"{bad} is not a valid format, element or property line")
     if not fmt:
-        raise InputError(path, "PLY header has no 'format ascii|binary_little_endian|binary_big_endian 1.0' line")
+        raise InputError(
+            path, "PLY header has no 'format ascii|binary_little_endian|binary_big_endian 1.0' line"
+        )
     return fmt, elements, newline + 1
 
 
@@ -217,12 +228,15 @@ def check_ply_body(path: Path, fmt: str, elements: list[PlyElement], header_len:
     body = size - header_len
     declared = ", ".join(e.describe() for e in elements)
     if fmt == "ascii":
-        need = sum(e.count * 2 * len(e.props) for e in elements)  # a digit and a separator per value
+        need = sum(
+            e.count * 2 * len(e.props) for e in elements
+        )  # a digit and a separator per value
     else:  # every scalar, and the count field of every list (lists may be empty)
         need = sum(e.count * sum(PLY_SIZES[t] for t, _ in e.props) for e in elements)
     if body < need:
         raise InputError(
-            path, f"truncated body: the header declares {declared} (at least {need} bytes) but the body holds {body} bytes"
+            path,
+            f"truncated body: the header declares {declared} (at least {need} bytes) but the body holds {body} bytes",
         )
     if fmt == "ascii":
         rows = sum(e.count for e in elements)
@@ -235,7 +249,10 @@ def check_ply_body(path: Path, fmt: str, elements: list[PlyElement], header_len:
                 last = chunk[-1:]
         lines += last != b"\n"
         if lines < rows:
-            raise InputError(path, f"truncated body: the header declares {declared} ({rows} lines) but the body has {lines}")
+            raise InputError(
+                path,
+                f"truncated body: the header declares {declared} ({rows} lines) but the body has {lines}",
+            )
         return
     endian = "<" if fmt == "binary_little_endian" else ">"
     with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as body_map:
@@ -244,7 +261,8 @@ def check_ply_body(path: Path, fmt: str, elements: list[PlyElement], header_len:
             end = _ply_rows_end(body_map, offset, e, endian)
             if end is None:
                 raise InputError(
-                    path, f"truncated body: the header declares {declared}, but the file ({size} bytes) ends within the {e.describe()}"
+                    path,
+                    f"truncated body: the header declares {declared}, but the file ({size} bytes) ends within the {e.describe()}",
                 )
             offset = end
 
@@ -258,7 +276,12 @@ def _ply_rows_end(buf: mmap.mmap, offset: int, e: PlyElement, endian: str) -> in
     rows of varying length (quads and triangles) are walked."""
     size = len(buf)
     layout = [
-        (PLY_SIZES[t], None if item is None else (struct.Struct(endian + _STRUCT_INTS[PLY_INTS[t]]), PLY_SIZES[item]))
+        (
+            PLY_SIZES[t],
+            None
+            if item is None
+            else (struct.Struct(endian + _STRUCT_INTS[PLY_INTS[t]]), PLY_SIZES[item]),
+        )
         for t, item in e.props
     ]
     lists = [i for i, (_, lst) in enumerate(layout) if lst is not None]
@@ -277,7 +300,9 @@ def _ply_rows_end(buf: mmap.mmap, offset: int, e: PlyElement, endian: str) -> in
         end = offset + e.count * row
         if end <= size:
             dtype = np.dtype(endian + PLY_INTS[e.props[i][0]])
-            counts = np.ndarray((e.count,), dtype=dtype, buffer=buf, offset=offset + pre, strides=(row,))
+            counts = np.ndarray(
+                (e.count,), dtype=dtype, buffer=buf, offset=offset + pre, strides=(row,)
+            )
             constant = bool(np.all(counts == first))
             del counts  # the map cannot close while a view of it exists
             if constant:
@@ -300,7 +325,9 @@ def check_mesh_file(path: Path) -> int | None:
         raise InputError(path, "mesh file is missing")
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
-        raise InputError(path, f"unsupported mesh format {suffix!r} (supported: {', '.join(MESH_SUFFIXES)})")
+        raise InputError(
+            path, f"unsupported mesh format {suffix!r} (supported: {', '.join(MESH_SUFFIXES)})"
+        )
     if suffix == ".ply":
         fmt, elements, header_len = read_ply_header(path)
         vertex = next((e for e in elements if e.name == "vertex"), None)
@@ -328,7 +355,11 @@ def _rgb_path(root: Path, rel: str | None) -> Path | None:
 
 
 def views_from_dataset_views(
-    views: list[ds.View], image_roots: list[Path], cameras_path: Path, want_images: bool, prefix: str
+    views: list[ds.View],
+    image_roots: list[Path],
+    cameras_path: Path,
+    want_images: bool,
+    prefix: str,
 ) -> list[ViewSpec]:
     out = []
     for i, v in enumerate(views):
@@ -336,7 +367,9 @@ def views_from_dataset_views(
         image = None
         if want_images and v.rgb is not None:
             # cameras.json is checked for '..' and absolute paths; symlinks may still lead out.
-            candidates = [ds.resolve_inside(r, v.rgb, cameras_path, f"views[{i}].rgb") for r in image_roots]
+            candidates = [
+                ds.resolve_inside(r, v.rgb, cameras_path, f"views[{i}].rgb") for r in image_roots
+            ]
             image = next((c for c in candidates if c.is_file()), None)
             if image is None:
                 raise InputError(
@@ -393,7 +426,9 @@ def _source_instance_images(root: Path | None, n_views: int) -> list[str | None]
     return [v.rgb for v in views]
 
 
-def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, textured: bool = True) -> SceneSpec:
+def read_bundle_spec(
+    path: str | os.PathLike[str], want_images: bool = False, textured: bool = True
+) -> SceneSpec:
     """A reconstruction bundle (directory or its bundle.json): mesh in the world frame + views."""
     bundle: Bundle = read_bundle(path)
     cams_path = bundle.file("cameras") or bundle.root / ds.CAMERAS
@@ -401,11 +436,15 @@ def read_bundle_spec(path: str | os.PathLike[str], want_images: bool = False, te
     src = bundle.source or {}
     mesh = _bundle_mesh(bundle, textured)
     name = f"{bundle.method} {src.get('instance', bundle.root.name)}".strip()
-    spec = SceneSpec(name=name, source=bundle.root / "bundle.json", meshes=[] if mesh is None else [mesh])
+    spec = SceneSpec(
+        name=name, source=bundle.root / "bundle.json", meshes=[] if mesh is None else [mesh]
+    )
     if mesh is not None and check_mesh_file(mesh.path) == 0:
         # core writes an empty mesh when the occupancy never crosses the threshold: still a bundle
         spec.meshes = []
-        spec.warnings.append(f"{mesh.path}: the reconstruction is empty (0 vertices); importing the cameras only")
+        spec.warnings.append(
+            f"{mesh.path}: the reconstruction is empty (0 vertices); importing the cameras only"
+        )
     if not views:
         return spec
     roots = [bundle.root]
@@ -487,14 +526,20 @@ def resolve_reference(
     base = Path(os.path.abspath(root))
     joined = Path(os.path.normpath(os.path.join(os.path.abspath(folder), ref)))
     if not joined.is_relative_to(base):
-        raise InputError(source, f"{what} {ref!r} names {joined}, outside the chosen file root {base}")
+        raise InputError(
+            source, f"{what} {ref!r} names {joined}, outside the chosen file root {base}"
+        )
     real, real_base = joined.resolve(), base.resolve()
     if real != real_base and not real.is_relative_to(real_base):
-        raise InputError(source, f"{what} {ref!r} resolves to {real}, outside the chosen file root {base}")
+        raise InputError(
+            source, f"{what} {ref!r} resolves to {real}, outside the chosen file root {base}"
+        )
     return joined
 
 
-def _resolve_nerf_image(folder: Path, file_path: str, source: Path, what: str, root: str | None) -> Path:
+def _resolve_nerf_image(
+    folder: Path, file_path: str, source: Path, what: str, root: str | None
+) -> Path:
     """The image ``file_path`` names (each candidate kept inside the root, see above)."""
     p = resolve_reference(folder, file_path, source, what, root)
     if p.suffix.lower() in IMAGE_SUFFIXES or p.is_file():
@@ -522,7 +567,9 @@ def export_frame(doc: dict[str, Any], path: Path) -> np.ndarray | None:
         raise InputError(path, f"neural_scenes.scene_scale must be a positive number, got {scale}")
     up_axis = meta.get("up_axis", "z")
     if up_axis not in cv.UP_AXES:
-        raise InputError(path, f"neural_scenes.up_axis must be one of {list(cv.UP_AXES)}, got {up_axis!r}")
+        raise InputError(
+            path, f"neural_scenes.up_axis must be one of {list(cv.UP_AXES)}, got {up_axis!r}"
+        )
     return cv.similarity(1.0 / scale, cv.up_axis_rotation(up_axis)[:3, :3].T)
 
 
@@ -538,7 +585,9 @@ def _nerf_pose(T: np.ndarray, path: Path, where: str) -> tuple[np.ndarray, np.nd
         try:
             pose, scale = cv.pose_without_scale(T)
         except cv.ConventionError as e:
-            raise InputError(path, f"{where}transform_matrix: {rigid}; it is not a scaled camera either: {e}") from None
+            raise InputError(
+                path, f"{where}transform_matrix: {rigid}; it is not a scaled camera either: {e}"
+            ) from None
         return cv.matrix_world_to_c2w(pose), scale
 
 
@@ -576,7 +625,9 @@ def parse_nerf_doc(
         try:
             T = np.asarray(fr["transform_matrix"], dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise InputError(path, f"{where}transform_matrix must be a 4x4 numeric matrix ({e})") from None
+            raise InputError(
+                path, f"{where}transform_matrix must be a 4x4 numeric matrix ({e})"
+            ) from None
         c2w, obj_scale = _nerf_pose(T, path, where)
         if obj_scale is not None:
             scaled.append((i, obj_scale))
@@ -590,7 +641,11 @@ def parse_nerf_doc(
         file_path = fr.get("file_path")
         if file_path is not None and not isinstance(file_path, str):
             raise InputError(path, f"{where}file_path must be a string")
-        image = _resolve_nerf_image(path.parent, file_path, path, f"{where}file_path", root) if file_path else None
+        image = (
+            _resolve_nerf_image(path.parent, file_path, path, f"{where}file_path", root)
+            if file_path
+            else None
+        )
         w, h = get("w"), get("h")
         if w is None or h is None:
             if image is None or not image.is_file():
@@ -618,7 +673,11 @@ def parse_nerf_doc(
         fl_y = fl_y if fl_y is not None else fl_x
         cx, cy = get("cx"), get("cy")
         K = np.array(
-            [[fl_x, 0.0, w / 2.0 if cx is None else cx], [0.0, fl_y, h / 2.0 if cy is None else cy], [0.0, 0.0, 1.0]]
+            [
+                [fl_x, 0.0, w / 2.0 if cx is None else cx],
+                [0.0, fl_y, h / 2.0 if cy is None else cy],
+                [0.0, 0.0, 1.0],
+            ]
         )
         try:
             # Blender renders int(w) x int(h) pixels over the sensor: K follows (whole sizes: as is).
@@ -631,7 +690,9 @@ def parse_nerf_doc(
         check_blender_camera(K, W, H, path, f"frames[{i}]: ")
         if want_images:
             if image is None:
-                raise InputError(path, f"{where}file_path is missing (import with images off to skip images)")
+                raise InputError(
+                    path, f"{where}file_path is missing (import with images off to skip images)"
+                )
             check_image(image, f"{path.name} {where}file_path")
         name = Path(file_path).stem if file_path else f"frame_{i:04d}"
         views.append(ViewSpec(f"{prefix}{name}", K, c2w, W, H, image if want_images else None))
@@ -661,7 +722,9 @@ def _frames(indices: list[int], total: int) -> str:
 
 
 def read_nerf_spec(
-    path: str | os.PathLike[str], want_images: bool = False, root: str | os.PathLike[str] | None = None
+    path: str | os.PathLike[str],
+    want_images: bool = False,
+    root: str | os.PathLike[str] | None = None,
 ) -> SceneSpec:
     """A transforms.json, or a folder with transforms.json or transforms_{train,val,test}.json
     (each split becomes its own sub-collection). The images and ``ply_file_path`` must lie
@@ -670,16 +733,24 @@ def read_nerf_spec(
     path = Path(path)
     if path.is_dir():
         files = [path / "transforms.json"] if (path / "transforms.json").is_file() else []
-        files = files or [path / f"transforms_{s}.json" for s in NERF_SPLITS if (path / f"transforms_{s}.json").is_file()]
+        files = files or [
+            path / f"transforms_{s}.json"
+            for s in NERF_SPLITS
+            if (path / f"transforms_{s}.json").is_file()
+        ]
         if not files:
-            raise InputError(path, "no transforms.json or transforms_{train,val,test}.json in this folder")
+            raise InputError(
+                path, "no transforms.json or transforms_{train,val,test}.json in this folder"
+            )
     else:
         files = [path]
     spec = SceneSpec(name=path.stem if path.is_file() else path.name, source=files[0])
     for f in files:
         doc = ds.read_json(f)
         split = f.stem.removeprefix("transforms_") if f.stem.startswith("transforms_") else ""
-        views, warnings = parse_nerf_doc(doc, f, want_images, prefix=f"{split}_" if split else "", root=root)
+        views, warnings = parse_nerf_doc(
+            doc, f, want_images, prefix=f"{split}_" if split else "", root=root
+        )
         spec.warnings += warnings
         if split and len(files) > 1:
             spec.groups[split] = views
@@ -738,7 +809,9 @@ def read_srn_spec(path: str | os.PathLike[str], want_images: bool = False) -> Sc
         raise InputError(pose_dir, "no pose/*.txt files")
     rgb_dir = root / "rgb"
     views = []
-    first_image = next((p for ext in (".png", ".jpg") for p in sorted(rgb_dir.glob(f"*{ext}"))), None)
+    first_image = next(
+        (p for ext in (".png", ".jpg") for p in sorted(rgb_dir.glob(f"*{ext}"))), None
+    )
     if first_image is not None:
         iw, ih = image_size(first_image)
         if (iw, ih) != (W, H):
@@ -749,16 +822,28 @@ def read_srn_spec(path: str | os.PathLike[str], want_images: bool = False) -> Sc
     for p in poses:
         nums = [x for row in _read_numbers(p) for x in row]
         if len(nums) != 16:
-            raise InputError(p, f"expected 16 numbers (a 4x4 camera-to-world matrix), got {len(nums)}")
+            raise InputError(
+                p, f"expected 16 numbers (a 4x4 camera-to-world matrix), got {len(nums)}"
+            )
         try:
             c2w = cv.check_c2w(np.array(nums).reshape(4, 4))
         except cv.ConventionError as e:
             raise InputError(p, str(e)) from None
         image = None
         if want_images:
-            image = next((rgb_dir / f"{p.stem}{ext}" for ext in (".png", ".jpg") if (rgb_dir / f"{p.stem}{ext}").is_file()), None)
+            image = next(
+                (
+                    rgb_dir / f"{p.stem}{ext}"
+                    for ext in (".png", ".jpg")
+                    if (rgb_dir / f"{p.stem}{ext}").is_file()
+                ),
+                None,
+            )
             if image is None:
-                raise InputError(rgb_dir / f"{p.stem}.png", "image is missing (import with images off to skip images)")
+                raise InputError(
+                    rgb_dir / f"{p.stem}.png",
+                    "image is missing (import with images off to skip images)",
+                )
         views.append(ViewSpec(f"view_{p.stem}", K, c2w, W, H, image))
     return SceneSpec(name=root.name, source=root / "intrinsics.txt", views=views)
 

@@ -92,7 +92,14 @@ def object_world_bounds(objects: Sequence[Any]) -> np.ndarray | None:
     """World-space axis-aligned bounds of objects' bounding boxes (None when there are none)."""
     pts = []
     for obj in objects:
-        if getattr(obj, "type", None) not in ("MESH", "CURVE", "POINTCLOUD", "CURVES", "FONT", "SURFACE"):
+        if getattr(obj, "type", None) not in (
+            "MESH",
+            "CURVE",
+            "POINTCLOUD",
+            "CURVES",
+            "FONT",
+            "SURFACE",
+        ):
             continue
         M = np.array(obj.matrix_world)
         bb = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)
@@ -125,13 +132,17 @@ def _emission_material(name: str, image: Any) -> Any:
     return mat
 
 
-def create_image_plane(cam_obj: Any, K: np.ndarray, width: int, height: int, image: Any, collection: Any) -> Any:
+def create_image_plane(
+    cam_obj: Any, K: np.ndarray, width: int, height: int, image: Any, collection: Any
+) -> Any:
     """A textured quad filling the camera's drawn frame, parented to the camera (it follows the
     camera when the user moves it)."""
     import bpy
 
     depth = frame_depth(cam_obj.data.display_size, K, width)
-    corners = image_corners_camera(K, width, height, depth) * np.array([1.0, -1.0, -1.0])  # OpenCV -> Blender camera
+    corners = image_corners_camera(K, width, height, depth) * np.array(
+        [1.0, -1.0, -1.0]
+    )  # OpenCV -> Blender camera
     name = f"{cam_obj.name} image"
     mesh = bpy.data.meshes.new(name)
     mesh.from_pydata(corners.tolist(), [], [[3, 2, 1, 0]])  # counter-clockwise seen from the camera

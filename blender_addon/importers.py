@@ -81,7 +81,9 @@ class ImportOptions:
 @dataclass
 class ImportResult:
     collection: Any
-    objects: list[Any] = field(default_factory=list)  # everything created, meshes and cameras included
+    objects: list[Any] = field(
+        default_factory=list
+    )  # everything created, meshes and cameras included
     cameras: list[Any] = field(default_factory=list)
     meshes: list[Any] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -203,7 +205,9 @@ def create_cameras(
         collection.objects.link(obj)
         key = (v.width, v.height, round(float(v.K[0, 0] / v.K[1, 1]), 9))
         use_scene = not scene_set and key == scene_key
-        set_camera_K_c2w(obj, scene if use_scene else None, v.K, transform_c2w(v.c2w, options), v.width, v.height)
+        set_camera_K_c2w(
+            obj, scene if use_scene else None, v.K, transform_c2w(v.c2w, options), v.width, v.height
+        )
         scene_set = scene_set or use_scene
         if key != scene_key:
             mismatched += 1
@@ -220,7 +224,9 @@ def create_cameras(
             if options.images == "BACKGROUND":
                 frusta.add_background_image(obj, img)
             elif options.images == "PLANE":
-                extra.append(frusta.create_image_plane(obj, v.K, v.width, v.height, img, collection))
+                extra.append(
+                    frusta.create_image_plane(obj, v.K, v.width, v.height, img, collection)
+                )
         cams.append(obj)
     if mismatched:
         W, H, _ = scene_key
@@ -244,7 +250,9 @@ def _unique_collection_name(base: str) -> str:
     return name
 
 
-def import_scene_spec(context: bpy.types.Context, spec: SceneSpec, options: ImportOptions) -> ImportResult:
+def import_scene_spec(
+    context: bpy.types.Context, spec: SceneSpec, options: ImportOptions
+) -> ImportResult:
     """Create ``spec`` in Blender, all or nothing."""
     options.validate()
     with all_or_nothing(context):
@@ -277,7 +285,9 @@ def import_scene_spec(context: bpy.types.Context, spec: SceneSpec, options: Impo
             if group:
                 target = bpy.data.collections.new(f"{coll.name} {group}")
                 coll.children.link(target)
-            cams, extra, warnings = create_cameras(context, views, target, options, size, source, set_scene)
+            cams, extra, warnings = create_cameras(
+                context, views, target, options, size, source, set_scene
+            )
             set_scene = False  # one group decides the scene's resolution
             result.cameras += cams
             result.objects += extra
@@ -285,7 +295,9 @@ def import_scene_spec(context: bpy.types.Context, spec: SceneSpec, options: Impo
         if options.renderable_frusta and all_views:
             cams = [(v.K, transform_c2w(v.c2w, options), v.width, v.height) for v in all_views]
             depths = [frusta.frame_depth(size, v.K, v.width) for v in all_views]
-            result.objects.append(frusta.create_frusta_object(f"{coll.name} frusta", cams, depths, coll, 0.04 * size))
+            result.objects.append(
+                frusta.create_frusta_object(f"{coll.name} frusta", cams, depths, coll, 0.04 * size)
+            )
         result.objects = result.meshes + result.cameras + result.objects
         if not result.objects:
             raise InputError(spec.source, "nothing to import (no mesh and no views)")
@@ -303,16 +315,22 @@ def _opts(options: ImportOptions | None, **overrides: Any) -> ImportOptions:
 
 
 def import_bundle(
-    path: str | os.PathLike[str], context: bpy.types.Context | None = None, options: ImportOptions | None = None
+    path: str | os.PathLike[str],
+    context: bpy.types.Context | None = None,
+    options: ImportOptions | None = None,
 ) -> ImportResult:
     """A reconstruction bundle (folder or bundle.json): its mesh and its source views."""
     options = _opts(options)
-    spec = formats.read_bundle_spec(path, want_images=options.want_images, textured=options.textured)
+    spec = formats.read_bundle_spec(
+        path, want_images=options.want_images, textured=options.textured
+    )
     return import_scene_spec(context or bpy.context, spec, options)
 
 
 def import_dataset_instance(
-    path: str | os.PathLike[str], context: bpy.types.Context | None = None, options: ImportOptions | None = None
+    path: str | os.PathLike[str],
+    context: bpy.types.Context | None = None,
+    options: ImportOptions | None = None,
 ) -> ImportResult:
     """A dataset instance folder (cameras.json + mesh.ply placed with its loc/scale)."""
     options = _opts(options)
@@ -321,17 +339,23 @@ def import_dataset_instance(
 
 
 def import_nerf_transforms(
-    path: str | os.PathLike[str], context: bpy.types.Context | None = None, options: ImportOptions | None = None
+    path: str | os.PathLike[str],
+    context: bpy.types.Context | None = None,
+    options: ImportOptions | None = None,
 ) -> ImportResult:
     """A NeRF/nerfstudio/instant-ngp transforms.json (or a folder of transforms_<split>.json);
     the files it names must lie inside ``options.file_root`` (default: its own folder)."""
     options = _opts(options)
-    spec = formats.read_nerf_spec(path, want_images=options.want_images, root=options.file_root or None)
+    spec = formats.read_nerf_spec(
+        path, want_images=options.want_images, root=options.file_root or None
+    )
     return import_scene_spec(context or bpy.context, spec, options)
 
 
 def import_srn_folder(
-    path: str | os.PathLike[str], context: bpy.types.Context | None = None, options: ImportOptions | None = None
+    path: str | os.PathLike[str],
+    context: bpy.types.Context | None = None,
+    options: ImportOptions | None = None,
 ) -> ImportResult:
     """An SRN instance folder (intrinsics.txt, pose/*.txt, rgb/*.png)."""
     options = _opts(options)

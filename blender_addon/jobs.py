@@ -215,7 +215,13 @@ class ProcessJob(Job):
         log = open(self.log_path, "ab")
         try:
             self.proc = subprocess.Popen(
-                self.cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=cwd, **kwargs
+                self.cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                cwd=cwd,
+                **kwargs,
             )
         finally:
             log.close()
@@ -345,7 +351,9 @@ def follow(job: ProcessJob, message: str = "") -> Iterator[Progress]:
     try:
         while job.poll() == RUNNING:
             p = job.progress
-            yield Waiting(p.done if p else 0, p.total if p else None, (p.message if p else "") or message)
+            yield Waiting(
+                p.done if p else 0, p.total if p else None, (p.message if p else "") or message
+            )
         if job.state != FINISHED:
             raise RuntimeError(f"{job.label} {job.message} (log: {job.log_path})")
     finally:
@@ -356,7 +364,9 @@ def follow(job: ProcessJob, message: str = "") -> Iterator[Progress]:
 # Command lines: each one function, so adapting to a changed CLI is a one-place edit.
 
 
-def child_env(pythonpath: Sequence[str | os.PathLike[str]] = (), base: dict[str, str] | None = None) -> dict[str, str]:
+def child_env(
+    pythonpath: Sequence[str | os.PathLike[str]] = (), base: dict[str, str] | None = None
+) -> dict[str, str]:
     """Environment for a child: ``pythonpath`` entries first on PYTHONPATH (so ``-m datagen``
     resolves to the extension's own copy), unbuffered output (progress arrives as it happens) and
     the protocol flag."""
@@ -378,7 +388,16 @@ def blender_script_launcher(blender: str, script: str | os.PathLike[str]) -> lis
     ``python -m datagen`` (Blender's bundled Python has bpy built in but cannot ``import bpy`` as a
     plain interpreter, so ``<bundled python> -m datagen`` would not work).
     """
-    return [blender, "--background", "--factory-startup", "--python-exit-code", "1", "--python", str(script), "--"]
+    return [
+        blender,
+        "--background",
+        "--factory-startup",
+        "--python-exit-code",
+        "1",
+        "--python",
+        str(script),
+        "--",
+    ]
 
 
 def datagen_render_command(

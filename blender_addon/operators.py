@@ -103,13 +103,23 @@ FILE_ROOT_PROP = bpy.props.StringProperty(
 
 
 def _import_operator(
-    name: str, idname: str, label: str, kind: str, directory: bool, glob: str, extra: dict[str, Any] | None = None
+    name: str,
+    idname: str,
+    label: str,
+    kind: str,
+    directory: bool,
+    glob: str,
+    extra: dict[str, Any] | None = None,
 ) -> type:
     annotations: dict[str, Any] = {**props.import_option_props(), **(extra or {})}
     if directory:
-        annotations["directory"] = bpy.props.StringProperty(name="Folder", subtype="DIR_PATH", default="")
+        annotations["directory"] = bpy.props.StringProperty(
+            name="Folder", subtype="DIR_PATH", default=""
+        )
     else:
-        annotations["filepath"] = bpy.props.StringProperty(name="File", subtype="FILE_PATH", default="")
+        annotations["filepath"] = bpy.props.StringProperty(
+            name="File", subtype="FILE_PATH", default=""
+        )
         annotations["filter_glob"] = bpy.props.StringProperty(default=glob, options={"HIDDEN"})
     cls = type(
         name,
@@ -127,15 +137,33 @@ def _import_operator(
 
 
 NS_OT_import_bundle = _import_operator(
-    "NS_OT_import_bundle", "ns.import_bundle", "Import Reconstruction Bundle", "BUNDLE", False, "bundle.json"
+    "NS_OT_import_bundle",
+    "ns.import_bundle",
+    "Import Reconstruction Bundle",
+    "BUNDLE",
+    False,
+    "bundle.json",
 )
 NS_OT_import_dataset_instance = _import_operator(
-    "NS_OT_import_dataset_instance", "ns.import_dataset_instance", "Import Dataset Instance", "INSTANCE", True, ""
+    "NS_OT_import_dataset_instance",
+    "ns.import_dataset_instance",
+    "Import Dataset Instance",
+    "INSTANCE",
+    True,
+    "",
 )
 NS_OT_import_nerf = _import_operator(
-    "NS_OT_import_nerf", "ns.import_nerf", "Import NeRF transforms.json", "NERF", False, "*.json", {"file_root": FILE_ROOT_PROP}
+    "NS_OT_import_nerf",
+    "ns.import_nerf",
+    "Import NeRF transforms.json",
+    "NERF",
+    False,
+    "*.json",
+    {"file_root": FILE_ROOT_PROP},
 )
-NS_OT_import_srn = _import_operator("NS_OT_import_srn", "ns.import_srn", "Import SRN Folder", "SRN", True, "")
+NS_OT_import_srn = _import_operator(
+    "NS_OT_import_srn", "ns.import_srn", "Import SRN Folder", "SRN", True, ""
+)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -148,7 +176,10 @@ def _finish_or_leave(op: bpy.types.Operator, slot: str, mode: str, timeout: floa
     assert job is not None
     if not _should_wait(mode):
         pid = getattr(job, "pid", None)
-        op.report({"INFO"}, f"{job.label} started" + (f" (pid {pid})" if pid else "") + f"; log: {job.log_path}")
+        op.report(
+            {"INFO"},
+            f"{job.label} started" + (f" (pid {pid})" if pid else "") + f"; log: {job.log_path}",
+        )
         return {"FINISHED"}
     runner.wait(slot, timeout=timeout if timeout > 0 else None)
     state, message = runner.outcome(slot)
@@ -174,7 +205,9 @@ class NS_OT_render_dataset(bpy.types.Operator):
     __annotations__ = {
         **props.dataset_props(),
         "mode": props.mode_prop(),
-        "timeout": bpy.props.FloatProperty(name="Timeout", description="Seconds (Wait mode; 0 = none)", default=0.0, min=0.0),
+        "timeout": bpy.props.FloatProperty(
+            name="Timeout", description="Seconds (Wait mode; 0 = none)", default=0.0, min=0.0
+        ),
     }
 
     def execute(self, context: bpy.types.Context) -> set[str]:
@@ -222,7 +255,11 @@ def _import_after(
 def _pack_images_under(folder: Path) -> None:
     root = Path(folder).resolve()
     for img in bpy.data.images:
-        if img.packed_file is None and img.filepath and Path(bpy.path.abspath(img.filepath)).resolve().is_relative_to(root):
+        if (
+            img.packed_file is None
+            and img.filepath
+            and Path(bpy.path.abspath(img.filepath)).resolve().is_relative_to(root)
+        ):
             img.pack()
 
 
@@ -236,7 +273,9 @@ class NS_OT_render_selection(bpy.types.Operator):
     __annotations__ = {
         **props.selection_props(),
         "mode": props.mode_prop(),
-        "import_result": bpy.props.BoolProperty(name="Import result", description="Import the written instance", default=False),
+        "import_result": bpy.props.BoolProperty(
+            name="Import result", description="Import the written instance", default=False
+        ),
         "timeout": bpy.props.FloatProperty(name="Timeout", default=0.0, min=0.0),
     }
 
@@ -244,10 +283,16 @@ class NS_OT_render_selection(bpy.types.Operator):
         def run() -> set[str]:
             out = _require_dir(_abspath(self.out), "output folder")
             settings = props.selection_settings_from(self)
-            steps = selection_dataset.render_selection_steps(context, out, settings, self.class_name, self.instance_name or None)
-            name = selection_dataset.safe_name(self.instance_name or (context.active_object or context.selected_objects[0]).name)
+            steps = selection_dataset.render_selection_steps(
+                context, out, settings, self.class_name, self.instance_name or None
+            )
+            name = selection_dataset.safe_name(
+                self.instance_name or (context.active_object or context.selected_objects[0]).name
+            )
             target = selection_dataset.instance_dir(out, self.class_name, name)
-            log = jobs.log_path_for(preferences.log_dir(preferences.get_prefs(context)), "selection")
+            log = jobs.log_path_for(
+                preferences.log_dir(preferences.get_prefs(context)), "selection"
+            )
             job = jobs.StepJob(steps, label="render selection", log_path=log)
             on_done = (
                 _import_after(target, importers.ImportOptions(images="NONE"), "INSTANCE")
@@ -260,7 +305,9 @@ class NS_OT_render_selection(bpy.types.Operator):
         return _run_reporting(self, run)
 
 
-def _then_process(first: Iterator[jobs.Progress] | None, make_job: Callable[[], jobs.ProcessJob]) -> Iterator[jobs.Progress]:
+def _then_process(
+    first: Iterator[jobs.Progress] | None, make_job: Callable[[], jobs.ProcessJob]
+) -> Iterator[jobs.Progress]:
     """Steps: run ``first`` (if any) to the end, then start the process and follow it."""
     if first is not None:
         yield from first
@@ -303,16 +350,27 @@ class NS_OT_reconstruct(bpy.types.Operator):
             out = Path(_abspath(self.out)) if self.out else None
             if out is not None:
                 # core refuses it too, but only after seconds of loading: tell the user now.
-                check_replaceable(out, is_bundle_dir, "reconstruction bundle", inputs=(dataset,) if dataset else ())
+                check_replaceable(
+                    out,
+                    is_bundle_dir,
+                    "reconstruction bundle",
+                    inputs=(dataset,) if dataset else (),
+                )
             first = None
             tmp_ds: Path | None = None
             if dataset is None:
-                settings = selection_dataset.SelectionRenderSettings(views=self.selection_views, resolution=64, samples=8)
+                settings = selection_dataset.SelectionRenderSettings(
+                    views=self.selection_views, resolution=64, samples=8
+                )
                 tmp_ds = make_temp_dir(None, "ns-selection-")
                 try:
-                    first = selection_dataset.render_selection_steps(context, tmp_ds, settings, "selection", "input")
+                    first = selection_dataset.render_selection_steps(
+                        context, tmp_ds, settings, "selection", "input"
+                    )
                 except BaseException:
-                    shutil.rmtree(tmp_ds, ignore_errors=True)  # nothing in it yet: validation failed
+                    shutil.rmtree(
+                        tmp_ds, ignore_errors=True
+                    )  # nothing in it yet: validation failed
                     raise
                 dataset, instance = tmp_ds, "selection/input"
             else:
@@ -334,18 +392,29 @@ class NS_OT_reconstruct(bpy.types.Operator):
                     job: jobs.Job = jobs.ProcessJob(cmd, log, label="reconstruct", env=env)
                 else:
                     job = jobs.StepJob(
-                        _then_process(first, lambda: jobs.ProcessJob(cmd, log.with_suffix(".core.log"), label="reconstruct", env=env)),
+                        _then_process(
+                            first,
+                            lambda: jobs.ProcessJob(
+                                cmd, log.with_suffix(".core.log"), label="reconstruct", env=env
+                            ),
+                        ),
                         label="reconstruct",
                         log_path=log,
                     )
                 on_done = (
-                    _import_after(out, props.import_options_from(self), "BUNDLE", keep_images_from=tmp_ds)
+                    _import_after(
+                        out, props.import_options_from(self), "BUNDLE", keep_images_from=tmp_ds
+                    )
                     if self.import_result
                     else (lambda j: f"bundle written to {out}")
                 )
                 # The selection's temporary dataset goes once the bundle is imported, or the job
                 # failed or was cancelled (images the import showed from it are packed first).
-                on_end = None if tmp_ds is None else (lambda j, d=tmp_ds: shutil.rmtree(d, ignore_errors=True))
+                on_end = (
+                    None
+                    if tmp_ds is None
+                    else (lambda j, d=tmp_ds: shutil.rmtree(d, ignore_errors=True))
+                )
                 runner.start("reconstruct", job, on_done=on_done, on_end=on_end)
             except BaseException:
                 if tmp_ds is not None:  # the job never started: nobody else removes it
@@ -380,7 +449,9 @@ class NS_OT_show_log(bpy.types.Operator):
     bl_idname = "ns.show_log"
     bl_label = "Show Log"
 
-    slot: bpy.props.EnumProperty(name="Job", items=[(s, s.title(), "") for s in runner.SLOTS], default="dataset")  # type: ignore[valid-type]
+    slot: bpy.props.EnumProperty(
+        name="Job", items=[(s, s.title(), "") for s in runner.SLOTS], default="dataset"
+    )  # type: ignore[valid-type]
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         job = runner.get(self.slot)
@@ -412,11 +483,15 @@ class NS_OT_export_scene(bpy.types.Operator):
     bl_idname = "ns.export_scene"
     bl_label = "Export Scene Picture"
 
-    bundles: bpy.props.StringProperty(name="Bundles", description="Bundle folders, separated by ';'")  # type: ignore[valid-type]
+    bundles: bpy.props.StringProperty(
+        name="Bundles", description="Bundle folders, separated by ';'"
+    )  # type: ignore[valid-type]
     blend_path: bpy.props.StringProperty(name="Blend file", subtype="FILE_PATH")  # type: ignore[valid-type]
     png_path: bpy.props.StringProperty(name="PNG", subtype="FILE_PATH")  # type: ignore[valid-type]
     engine: bpy.props.EnumProperty(  # type: ignore[valid-type]
-        name="Engine", items=(("WORKBENCH", "Workbench", ""), ("CYCLES", "Cycles", "")), default="WORKBENCH"
+        name="Engine",
+        items=(("WORKBENCH", "Workbench", ""), ("CYCLES", "Cycles", "")),
+        default="WORKBENCH",
     )
     width: bpy.props.IntProperty(name="Width", default=960, min=16)  # type: ignore[valid-type]
     height: bpy.props.IntProperty(name="Height", default=540, min=16)  # type: ignore[valid-type]
@@ -459,7 +534,9 @@ _classes = (
 
 def menu_import(self: Any, context: bpy.types.Context) -> None:
     self.layout.operator(NS_OT_import_bundle.bl_idname, text="Neural Scenes bundle (bundle.json)")
-    self.layout.operator(NS_OT_import_dataset_instance.bl_idname, text="Neural Scenes dataset instance")
+    self.layout.operator(
+        NS_OT_import_dataset_instance.bl_idname, text="Neural Scenes dataset instance"
+    )
     self.layout.operator(NS_OT_import_nerf.bl_idname, text="NeRF cameras (transforms.json)")
     self.layout.operator(NS_OT_import_srn.bl_idname, text="SRN cameras (folder)")
 
@@ -474,4 +551,3 @@ def unregister() -> None:
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
     for c in reversed(_classes):
         bpy.utils.unregister_class(c)
-

@@ -113,13 +113,17 @@ def datagen_launcher(prefs: NS_AddonPreferences | PrefValues | None = None) -> l
     if prefs.python_path:
         exe = _abs(prefs.python_path)
         if Path(exe).name.lower().startswith("blender"):  # a Blender binary, not a Python
-            return jobs.blender_script_launcher(exe, EXTENSION_DIR / "datagen" / "blender" / "entry.py")
+            return jobs.blender_script_launcher(
+                exe, EXTENSION_DIR / "datagen" / "blender" / "entry.py"
+            )
         return [exe, "-m", "datagen"]
     if running_as_bpy_module():
         return [sys.executable, "-m", "datagen"]
     # Inside the Blender application sys.executable is the bundled Python, which cannot import
     # bpy on its own: run datagen through the Blender binary instead.
-    return jobs.blender_script_launcher(bpy.app.binary_path, EXTENSION_DIR / "datagen" / "blender" / "entry.py")
+    return jobs.blender_script_launcher(
+        bpy.app.binary_path, EXTENSION_DIR / "datagen" / "blender" / "entry.py"
+    )
 
 
 def core_python(prefs: NS_AddonPreferences | PrefValues | None = None) -> str | None:
@@ -135,7 +139,9 @@ def core_python(prefs: NS_AddonPreferences | PrefValues | None = None) -> str | 
     return None
 
 
-def child_pythonpath(prefs: NS_AddonPreferences | PrefValues | None = None, for_core: bool = False) -> list[str]:
+def child_pythonpath(
+    prefs: NS_AddonPreferences | PrefValues | None = None, for_core: bool = False
+) -> list[str]:
     """PYTHONPATH entries for children. datagen jobs: the extension first, so ``-m datagen`` is
     the copy that shipped with this add-on. core jobs: the checkout first (core and the datagen
     it was written against), then the extension."""

@@ -22,7 +22,11 @@ METHODS = (
     ("srn", "SRN", "Scene Representation Networks"),
 )
 MODES = (
-    ("AUTO", "Auto", "Wait for the job in background mode (no event loop), else run it asynchronously"),
+    (
+        "AUTO",
+        "Auto",
+        "Wait for the job in background mode (no event loop), else run it asynchronously",
+    ),
     ("WAIT", "Wait", "Block until the job ends (scripts)"),
     ("ASYNC", "Async", "Return at once; a timer polls the job (call runner.tick() headless)"),
 )
@@ -34,34 +38,57 @@ def import_option_props() -> dict[str, Any]:
         "up_axis": bpy.props.EnumProperty(
             name="Up axis",
             description="The file's up axis (Y-up data is rotated to Blender's Z up)",
-            items=(("Z", "Z up", "Blender / the project's convention"), ("Y", "Y up", "ShapeNet / glTF style")),
+            items=(
+                ("Z", "Z up", "Blender / the project's convention"),
+                ("Y", "Y up", "ShapeNet / glTF style"),
+            ),
             default=d.up_axis,
         ),
         "scale": bpy.props.FloatProperty(
-            name="Scale", description="Uniform scale of meshes and camera positions", default=d.scale, min=1e-6, soft_max=100.0
+            name="Scale",
+            description="Uniform scale of meshes and camera positions",
+            default=d.scale,
+            min=1e-6,
+            soft_max=100.0,
         ),
         "images": bpy.props.EnumProperty(
             name="Images",
             description="Show each view's RGB image",
             items=(
                 ("NONE", "None", "Cameras only"),
-                ("BACKGROUND", "Background", "Camera background images (seen when looking through a camera)"),
+                (
+                    "BACKGROUND",
+                    "Background",
+                    "Camera background images (seen when looking through a camera)",
+                ),
                 ("PLANE", "Planes", "Textured planes inside the frusta"),
             ),
             default=d.images,
         ),
         "frustum_factor": bpy.props.FloatProperty(
-            name="Frustum size", description="Multiplies the automatic frustum display size", default=d.frustum_factor, min=1e-3, soft_max=10.0
+            name="Frustum size",
+            description="Multiplies the automatic frustum display size",
+            default=d.frustum_factor,
+            min=1e-3,
+            soft_max=10.0,
         ),
         "set_resolution": bpy.props.BoolProperty(
-            name="Set resolution", description="Set the scene's resolution from the views (exact intrinsics)", default=d.set_resolution
+            name="Set resolution",
+            description="Set the scene's resolution from the views (exact intrinsics)",
+            default=d.set_resolution,
         ),
-        "import_mesh": bpy.props.BoolProperty(name="Mesh", description="Import the mesh too", default=d.import_mesh),
+        "import_mesh": bpy.props.BoolProperty(
+            name="Mesh", description="Import the mesh too", default=d.import_mesh
+        ),
         "textured": bpy.props.BoolProperty(
-            name="Textured", description="Bundles: import the textured mesh (mesh.obj / mesh.glb) when there is one", default=d.textured
+            name="Textured",
+            description="Bundles: import the textured mesh (mesh.obj / mesh.glb) when there is one",
+            default=d.textured,
         ),
         "renderable_frusta": bpy.props.BoolProperty(
-            name="Renderable frusta", description="Also build a wireframe mesh of the frusta that shows in renders", default=d.renderable_frusta
+            name="Renderable frusta",
+            description="Also build a wireframe mesh of the frusta that shows in renders",
+            default=d.renderable_frusta,
         ),
     }
 
@@ -72,12 +99,24 @@ def mode_prop() -> Any:
 
 def dataset_props() -> dict[str, Any]:
     return {
-        "out": bpy.props.StringProperty(name="Output", description="Dataset folder to write", subtype="DIR_PATH", default=""),
-        "classes": bpy.props.StringProperty(name="Classes", description="Comma-separated datagen classes", default="chair"),
-        "instances": bpy.props.IntProperty(name="Instances", description="Instances per class", default=2, min=1),
-        "views": bpy.props.IntProperty(name="Views", description="Views per instance", default=24, min=1),
-        "resolution": bpy.props.IntProperty(name="Resolution", description="Square image size, pixels", default=128, min=8),
-        "samples": bpy.props.IntProperty(name="Samples", description="Cycles samples per pixel", default=16, min=1),
+        "out": bpy.props.StringProperty(
+            name="Output", description="Dataset folder to write", subtype="DIR_PATH", default=""
+        ),
+        "classes": bpy.props.StringProperty(
+            name="Classes", description="Comma-separated datagen classes", default="chair"
+        ),
+        "instances": bpy.props.IntProperty(
+            name="Instances", description="Instances per class", default=2, min=1
+        ),
+        "views": bpy.props.IntProperty(
+            name="Views", description="Views per instance", default=24, min=1
+        ),
+        "resolution": bpy.props.IntProperty(
+            name="Resolution", description="Square image size, pixels", default=128, min=8
+        ),
+        "samples": bpy.props.IntProperty(
+            name="Samples", description="Cycles samples per pixel", default=16, min=1
+        ),
         "seed": bpy.props.IntProperty(name="Seed", description="Root seed", default=0, min=0),
     }
 
@@ -85,20 +124,42 @@ def dataset_props() -> dict[str, Any]:
 def selection_props() -> dict[str, Any]:
     d = SelectionRenderSettings()
     return {
-        "out": bpy.props.StringProperty(name="Output", description="Dataset folder (created or added to)", subtype="DIR_PATH", default=""),
+        "out": bpy.props.StringProperty(
+            name="Output",
+            description="Dataset folder (created or added to)",
+            subtype="DIR_PATH",
+            default="",
+        ),
         "class_name": bpy.props.StringProperty(name="Class", default="selection"),
-        "instance_name": bpy.props.StringProperty(name="Instance", description="Empty: the active object's name", default=""),
+        "instance_name": bpy.props.StringProperty(
+            name="Instance", description="Empty: the active object's name", default=""
+        ),
         "views": bpy.props.IntProperty(name="Views", default=d.views, min=0),
         "resolution": bpy.props.IntProperty(name="Resolution", default=d.resolution, min=8),
         "samples": bpy.props.IntProperty(name="Samples", default=d.samples, min=1),
         "seed": bpy.props.IntProperty(name="Seed", default=d.seed, min=0),
-        "fov": bpy.props.FloatProperty(name="Field of view", description="Horizontal, degrees", default=d.fov, min=1.0, max=169.0),
+        "fov": bpy.props.FloatProperty(
+            name="Field of view",
+            description="Horizontal, degrees",
+            default=d.fov,
+            min=1.0,
+            max=169.0,
+        ),
         "sampler": bpy.props.EnumProperty(
             name="Views from",
-            items=(("sphere", "Sphere", ""), ("hemisphere", "Upper hemisphere", ""), ("random", "Random", "")),
+            items=(
+                ("sphere", "Sphere", ""),
+                ("hemisphere", "Upper hemisphere", ""),
+                ("random", "Random", ""),
+            ),
             default=d.sampler,
         ),
-        "distance": bpy.props.FloatProperty(name="Distance", description="Multiple of the distance that just fits the object", default=d.distance, min=0.1),
+        "distance": bpy.props.FloatProperty(
+            name="Distance",
+            description="Multiple of the distance that just fits the object",
+            default=d.distance,
+            min=0.1,
+        ),
         "depth_normals": bpy.props.BoolProperty(name="Depth and normals", default=d.depth_normals),
     }
 
@@ -110,23 +171,42 @@ def reconstruct_props() -> dict[str, Any]:
             name="Input",
             items=(
                 ("DATASET", "Dataset instance", "An instance of a dataset on disk"),
-                ("SELECTION", "Selection", "The selected objects, written to a temporary dataset instance first"),
+                (
+                    "SELECTION",
+                    "Selection",
+                    "The selected objects, written to a temporary dataset instance first",
+                ),
             ),
             default="DATASET",
         ),
         "checkpoint": bpy.props.StringProperty(name="Checkpoint", subtype="FILE_PATH", default=""),
         "dataset": bpy.props.StringProperty(name="Dataset", subtype="DIR_PATH", default=""),
-        "instance": bpy.props.StringProperty(name="Instance", description="<class>/<instance>", default=""),
-        "out": bpy.props.StringProperty(name="Bundle folder", description="Empty: a new temporary folder", subtype="DIR_PATH", default=""),
-        "device": bpy.props.StringProperty(name="Device", description="Passed as --device (empty: core's default)", default=""),
+        "instance": bpy.props.StringProperty(
+            name="Instance", description="<class>/<instance>", default=""
+        ),
+        "out": bpy.props.StringProperty(
+            name="Bundle folder",
+            description="Empty: a new temporary folder",
+            subtype="DIR_PATH",
+            default="",
+        ),
+        "device": bpy.props.StringProperty(
+            name="Device", description="Passed as --device (empty: core's default)", default=""
+        ),
         "selection_views": bpy.props.IntProperty(
-            name="Selection views", description="Views rendered of the selection for image-based methods (0: point cloud only)", default=0, min=0
+            name="Selection views",
+            description="Views rendered of the selection for image-based methods (0: point cloud only)",
+            default=0,
+            min=0,
         ),
     }
 
 
 def _annotate(cls: type, props: dict[str, Any], prefix: str = "") -> type:
-    cls.__annotations__ = {**getattr(cls, "__annotations__", {}), **{prefix + k: v for k, v in props.items()}}
+    cls.__annotations__ = {
+        **getattr(cls, "__annotations__", {}),
+        **{prefix + k: v for k, v in props.items()},
+    }
     return cls
 
 
@@ -162,7 +242,16 @@ def import_options_from(props: Any) -> ImportOptions:
 
 
 def selection_settings_from(props: Any) -> SelectionRenderSettings:
-    names = ("views", "resolution", "samples", "seed", "fov", "sampler", "distance", "depth_normals")
+    names = (
+        "views",
+        "resolution",
+        "samples",
+        "seed",
+        "fov",
+        "sampler",
+        "distance",
+        "depth_normals",
+    )
     return SelectionRenderSettings(**{k: getattr(props, k) for k in names})
 
 

@@ -53,7 +53,9 @@ def is_running(slot: str) -> bool:
     return job is not None and not job.done
 
 
-def start(slot: str, job: jobs.Job, on_done: OnDone | None = None, on_end: OnEnd | None = None) -> jobs.Job:
+def start(
+    slot: str, job: jobs.Job, on_done: OnDone | None = None, on_end: OnEnd | None = None
+) -> jobs.Job:
     """Register a started job under ``slot`` (one job per slot) and make sure the timer runs.
 
     ``on_done(job)`` runs once when the job FINISHED (its message is shown; raising fails the

@@ -84,7 +84,9 @@ FOV_DEG = 50.0
 ROW_FOV_DEG = 35.0  # from farther away: less perspective, the rows stay level
 
 
-def overview_c2w(bounds: np.ndarray, fov_deg: float, aspect: float) -> tuple[np.ndarray, float, float]:
+def overview_c2w(
+    bounds: np.ndarray, fov_deg: float, aspect: float
+) -> tuple[np.ndarray, float, float]:
     """An OpenCV c2w looking at the bounds' centre from above/aside, far enough that the bounding
     sphere fits the narrower field of view. Returns (c2w, distance, radius)."""
     lo, hi = np.asarray(bounds, dtype=np.float64)
@@ -99,7 +101,11 @@ def overview_c2w(bounds: np.ndarray, fov_deg: float, aspect: float) -> tuple[np.
 
 
 def fit_view(
-    points: np.ndarray, direction: Sequence[float], fov_deg: float, aspect: float, margin: float = 1.06
+    points: np.ndarray,
+    direction: Sequence[float],
+    fov_deg: float,
+    aspect: float,
+    margin: float = 1.06,
 ) -> tuple[np.ndarray, float, tuple[float, float]]:
     """The closest OpenCV c2w looking along ``-direction`` whose view holds every point, with the
     points' image centred (the camera slides sideways rather than turning). Horizontal field of
@@ -217,7 +223,9 @@ def ground_truth_root(bundle_root: Path, source: dict[str, Any]) -> Path | None:
     return root
 
 
-def read_ground_truth_spec(bundle_root: Path, source: dict[str, Any]) -> tuple[SceneSpec | None, str | None]:
+def read_ground_truth_spec(
+    bundle_root: Path, source: dict[str, Any]
+) -> tuple[SceneSpec | None, str | None]:
     """The source instance's mesh, placed with its loc/scale (``formats.read_instance_spec``, the
     dataset-instance importer's reader), without its cameras (the bundle brings those). Returns
     (spec, None) or (None, why it is skipped)."""
@@ -226,7 +234,10 @@ def read_ground_truth_spec(bundle_root: Path, source: dict[str, Any]) -> tuple[S
     if root is None:
         return None, f"{where}: no source dataset/instance recorded, no ground truth shown"
     if not (root / "mesh.ply").is_file():
-        return None, f"{root / 'mesh.ply'}: ground truth not found (dataset moved or deleted?), not shown"
+        return (
+            None,
+            f"{root / 'mesh.ply'}: ground truth not found (dataset moved or deleted?), not shown",
+        )
     try:
         spec = formats.read_instance_spec(root)
     except (DatasetError, OSError) as e:
@@ -238,10 +249,14 @@ def read_ground_truth_spec(bundle_root: Path, source: dict[str, Any]) -> tuple[S
     return spec, None
 
 
-def _read_sources(bundles: Sequence[str | os.PathLike[str]], options: ImportOptions, ground_truth: bool) -> list[_Source]:
+def _read_sources(
+    bundles: Sequence[str | os.PathLike[str]], options: ImportOptions, ground_truth: bool
+) -> list[_Source]:
     out = []
     for b in bundles:
-        spec = formats.read_bundle_spec(b, want_images=options.want_images, textured=options.textured)
+        spec = formats.read_bundle_spec(
+            b, want_images=options.want_images, textured=options.textured
+        )
         bundle = read_bundle(b)
         src = bundle.source or {}
         instance = src.get("instance") if isinstance(src.get("instance"), str) else bundle.root.name
@@ -277,7 +292,14 @@ def _camera_views(cams: Sequence[Any]) -> list[tuple[np.ndarray, np.ndarray, int
     out = []
     for c in cams:
         K = np.asarray(c["ns_K"], dtype=np.float64).reshape(3, 3)
-        out.append((K, cv.matrix_world_to_c2w(np.array(c.matrix_world)), int(c["ns_width"]), int(c["ns_height"])))
+        out.append(
+            (
+                K,
+                cv.matrix_world_to_c2w(np.array(c.matrix_world)),
+                int(c["ns_width"]),
+                int(c["ns_height"]),
+            )
+        )
     return out
 
 
@@ -320,7 +342,9 @@ def _add_frusta(p: _Placed, views: list[Any], size: float, scale: float) -> None
     p.frusta["ns_rig_scale"] = float(scale)
 
 
-def _add_label(name: str, text: str, collection: Any, location: np.ndarray, size: float, max_width: float) -> Any:
+def _add_label(
+    name: str, text: str, collection: Any, location: np.ndarray, size: float, max_width: float
+) -> Any:
     """An upright Text object facing -Y, centred at ``location`` (top edge), at most ``max_width``."""
     curve = bpy.data.curves.new(name, "FONT")
     curve.body = text
@@ -367,7 +391,9 @@ def _top_level(objs: Sequence[Any]) -> list[Any]:
     return [o for o in objs if o.parent is None]
 
 
-def _build(sources: list[_Source], context: Any, options: ImportOptions, layout: str) -> list[_Placed]:
+def _build(
+    sources: list[_Source], context: Any, options: ImportOptions, layout: str
+) -> list[_Placed]:
     gt_options = dataclasses.replace(options, renderable_frusta=False, set_resolution=False)
     placed = []
     for s in sources:
@@ -392,7 +418,9 @@ def _build(sources: list[_Source], context: Any, options: ImportOptions, layout:
     # The drawn rigs: exact in the stack layout; in the row layout shrunk about each object's
     # centre so that they fit its column (the camera objects themselves stay exact).
     rigs, reach, below = [], 0.0, -0.5 * float(extent[2])
-    radius = RIG_RADIUS * max(0.5 * float(np.linalg.norm(p.bounds[1] - p.bounds[0])) for p in placed)
+    radius = RIG_RADIUS * max(
+        0.5 * float(np.linalg.norm(p.bounds[1] - p.bounds[0])) for p in placed
+    )
     for p in placed:
         views = _camera_views(p.result.cameras)
         s = _rig_scale(p, views, radius) if row else 1.0
@@ -400,7 +428,9 @@ def _build(sources: list[_Source], context: Any, options: ImportOptions, layout:
         views = _scaled_rig(views, centre, s)
         size = p.result.display_size
         if row and views:  # sized for the drawn rig and the whole column (mesh and ground truth)
-            size = frusta.frustum_display_size(np.array([v[1][:3, 3] for v in views]), p.bounds, 0.8)
+            size = frusta.frustum_display_size(
+                np.array([v[1][:3, 3] for v in views]), p.bounds, 0.8
+            )
         rigs.append((views, size, s))
         for v in views:
             rel = v[1][:3, 3] - centre
@@ -409,7 +439,9 @@ def _build(sources: list[_Source], context: Any, options: ImportOptions, layout:
     pitch_x = max(COLUMN_SPACING * max(float(extent[0]), 0.5 * float(extent[1])), 2.0 * reach)
     label_size = 0.08 * pitch_x
     gap = 0.3 * label_size
-    pitch_z = max(ROW_SPACING * float(extent[2]), reach + 0.5 * float(extent[2]) + 1.5 * label_size + 2 * gap)
+    pitch_z = max(
+        ROW_SPACING * float(extent[2]), reach + 0.5 * float(extent[2]) + 1.5 * label_size + 2 * gap
+    )
     front = -0.5 * float(extent[1])
     for i, p in enumerate(placed):
         lo, hi = p.bounds
@@ -418,9 +450,13 @@ def _build(sources: list[_Source], context: Any, options: ImportOptions, layout:
         _add_frusta(p, *rigs[i])
         if row:
             p.offset = np.array([i * pitch_x, 0.0, 0.0]) - centre
-            text = f"{p.source.method} {p.source.instance}" + ("" if p.result.meshes else " (empty)")
+            text = f"{p.source.method} {p.source.instance}" + (
+                "" if p.result.meshes else " (empty)"
+            )
             at = centre + np.array([0.0, front, below - gap])
-            p.labels.append(_add_label(f"{coll.name} label", text, coll, at, label_size, 0.95 * pitch_x))
+            p.labels.append(
+                _add_label(f"{coll.name} label", text, coll, at, label_size, 0.95 * pitch_x)
+            )
         # everything the bundle created moves as one: top-level objects under one Empty
         movers = _top_level(p.result.objects + ([p.frusta] if p.frusta else []) + p.labels)
         p.place = bpy.data.objects.new(f"{coll.name} place", None)
@@ -437,7 +473,14 @@ def _build(sources: list[_Source], context: Any, options: ImportOptions, layout:
             gt_objs = list(p.gt.objects)
             if row:
                 at = centre + np.array([0.0, front, -0.5 * float(extent[2]) - gap])
-                label = _add_label(f"{gcoll.name} label", "ground truth", gcoll, at, 0.8 * label_size, 0.95 * pitch_x)
+                label = _add_label(
+                    f"{gcoll.name} label",
+                    "ground truth",
+                    gcoll,
+                    at,
+                    0.8 * label_size,
+                    0.95 * pitch_x,
+                )
                 gt_objs.append(label)
                 p.labels.append(label)
             for obj in _top_level(gt_objs):
@@ -462,10 +505,14 @@ def _framed_points(placed: list[_Placed], layout: str) -> np.ndarray:
             pts.append(bb @ M[:3, :3].T + M[:3, 3])
         if p.frusta is not None:
             M = np.array(p.frusta.matrix_world)
-            v = np.array([tuple(x.co) for x in p.frusta.data.vertices], dtype=np.float64).reshape(-1, 3)
+            v = np.array([tuple(x.co) for x in p.frusta.data.vertices], dtype=np.float64).reshape(
+                -1, 3
+            )
             pts.append(v @ M[:3, :3].T + M[:3, 3])
         if layout == "stack" or not pts:
-            pts.append(np.array([np.array(c.matrix_world)[:3, 3] for c in p.result.cameras]).reshape(-1, 3))
+            pts.append(
+                np.array([np.array(c.matrix_world)[:3, 3] for c in p.result.cameras]).reshape(-1, 3)
+            )
     return np.vstack(pts) if pts else np.zeros((0, 3))
 
 
@@ -502,7 +549,9 @@ def export_scene(
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     W, H = (int(x) for x in resolution)
-    options = dataclasses.replace(options or ImportOptions(), renderable_frusta=False)  # frusta: built here
+    options = dataclasses.replace(
+        options or ImportOptions(), renderable_frusta=False
+    )  # frusta: built here
     options.validate()
     sources = _read_sources(bundles, options, ground_truth)
     if fresh:
@@ -511,7 +560,12 @@ def export_scene(
     scene = context.scene
     with all_or_nothing(context):
         placed = _build(sources, context, options, layout)
-        view_res = (scene.render.resolution_x, scene.render.resolution_y, scene.render.pixel_aspect_x, scene.render.pixel_aspect_y)
+        view_res = (
+            scene.render.resolution_x,
+            scene.render.resolution_y,
+            scene.render.pixel_aspect_x,
+            scene.render.pixel_aspect_y,
+        )
         points = _framed_points(placed, layout)
         if len(points) == 0:
             raise ValueError("nothing was imported to look at")

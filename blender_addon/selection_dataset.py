@@ -49,7 +49,18 @@ from .formats import InputError
 from .jobs import Progress
 
 SAMPLERS = ("sphere", "hemisphere", "random")
-RENDERABLE = ("MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES", "POINTCLOUD", "VOLUME", "GPENCIL", "GREASEPENCIL")
+RENDERABLE = (
+    "MESH",
+    "CURVE",
+    "SURFACE",
+    "META",
+    "FONT",
+    "CURVES",
+    "POINTCLOUD",
+    "VOLUME",
+    "GPENCIL",
+    "GREASEPENCIL",
+)
 
 
 @dataclass
@@ -214,18 +225,29 @@ def _configure_render(saved: _Saved, scene: Any, samples: int) -> None:
     saved.set(scene.view_settings, "look", "None")
     saved.set(scene.view_settings, "exposure", 0.0)
     saved.set(scene.view_settings, "gamma", 1.0)
-    for key in ("resolution_x", "resolution_y", "resolution_percentage", "pixel_aspect_x", "pixel_aspect_y", "filepath"):
+    for key in (
+        "resolution_x",
+        "resolution_y",
+        "resolution_percentage",
+        "pixel_aspect_x",
+        "pixel_aspect_y",
+        "filepath",
+    ):
         saved.set(r, key, getattr(r, key))
 
 
 def validate_selection(context: Any) -> list[Any]:
     objs = [o for o in context.selected_objects if o.type in RENDERABLE]
     if not objs:
-        raise InputError(Path(bpy.data.filepath or "<scene>"), "select at least one mesh-like object to render")
+        raise InputError(
+            Path(bpy.data.filepath or "<scene>"), "select at least one mesh-like object to render"
+        )
     return objs
 
 
-def _update_manifest(out: Path, instance_id: str, record: dict[str, Any], settings: dict[str, Any], seed: int) -> None:
+def _update_manifest(
+    out: Path, instance_id: str, record: dict[str, Any], settings: dict[str, Any], seed: int
+) -> None:
     """Add the instance's record to ``out/manifest.json`` (created when absent), read-modify-write
     under the dataset's manifest lock, as the renderer's runs do (``datagen.manifest``), so a
     render run writing the same dataset at the same time loses neither's records."""
@@ -276,7 +298,9 @@ def render_selection_steps(
     loc, scale = cv.canonical_frame(verts)
     bounds = np.stack([verts.min(axis=0), verts.max(axis=0)])
     views = sample_views(bounds, settings)
-    return _render_steps(scene, objects, out, settings, instance_id, verts, faces, views, (loc, scale))
+    return _render_steps(
+        scene, objects, out, settings, instance_id, verts, faces, views, (loc, scale)
+    )
 
 
 def _render_steps(
@@ -302,7 +326,9 @@ def _render_steps(
             canon = cv.world_to_canonical(verts, loc, scale)
             w.write_mesh(canon, faces)
             pts, nrm, _ = sample_surface(canon, faces, settings.n_surface, settings.seed)
-            w.write_pointcloud(ds.PointCloud(pts.astype(np.float32), nrm.astype(np.float32), loc, scale))
+            w.write_pointcloud(
+                ds.PointCloud(pts.astype(np.float32), nrm.astype(np.float32), loc, scale)
+            )
             w.write_params(
                 {
                     "source": "blender selection",
@@ -370,4 +396,10 @@ def instance_dir(out: str | Path, class_name: str, instance_name: str) -> Path:
     return Path(out) / safe_name(class_name) / safe_name(instance_name)
 
 
-__all__ = ["SelectionRenderSettings", "instance_dir", "render_selection_steps", "sample_views", "view_directions"]
+__all__ = [
+    "SelectionRenderSettings",
+    "instance_dir",
+    "render_selection_steps",
+    "sample_views",
+    "view_directions",
+]

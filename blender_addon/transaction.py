@@ -15,7 +15,13 @@ from typing import Any
 import bpy
 
 #: Scene render settings that importers change (resolution and pixel aspect come with the views).
-RENDER_KEYS = ("resolution_x", "resolution_y", "resolution_percentage", "pixel_aspect_x", "pixel_aspect_y")
+RENDER_KEYS = (
+    "resolution_x",
+    "resolution_y",
+    "resolution_percentage",
+    "pixel_aspect_x",
+    "pixel_aspect_y",
+)
 
 
 def _id_collections() -> list[str]:
@@ -28,13 +34,19 @@ def _id_collections() -> list[str]:
             value = getattr(bpy.data, name)
         except AttributeError:
             continue
-        if isinstance(value, bpy.types.bpy_prop_collection) and name not in ("window_managers", "screens", "workspaces"):
+        if isinstance(value, bpy.types.bpy_prop_collection) and name not in (
+            "window_managers",
+            "screens",
+            "workspaces",
+        ):
             names.append(name)
     return names
 
 
 def snapshot_ids() -> dict[str, set[int]]:
-    return {name: {idb.as_pointer() for idb in getattr(bpy.data, name)} for name in _id_collections()}
+    return {
+        name: {idb.as_pointer() for idb in getattr(bpy.data, name)} for name in _id_collections()
+    }
 
 
 def new_ids(before: dict[str, set[int]]) -> list[Any]:
@@ -56,7 +68,11 @@ class SceneState:
         # collections are removed, and an old reference to one would dangle.
         self.active_collection = self.view_layer.active_layer_collection.collection
         self.active = self.view_layer.objects.active
-        self.selected = {o.as_pointer() for o in self.view_layer.objects if o.select_get(view_layer=self.view_layer)}
+        self.selected = {
+            o.as_pointer()
+            for o in self.view_layer.objects
+            if o.select_get(view_layer=self.view_layer)
+        }
 
     def restore(self) -> None:
         for k, v in self.render.items():

@@ -158,7 +158,9 @@ def load_checkpoint(
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(path, f"not a readable checkpoint ({first})") from None
     if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(path, f"not a neural-scenes checkpoint (no format {CHECKPOINT_FORMAT!r})")
+        raise CheckpointError(
+            path, f"not a neural-scenes checkpoint (no format {CHECKPOINT_FORMAT!r})"
+        )
     version = doc.get("format_version")
     if version not in SUPPORTED_CHECKPOINT_VERSIONS:
         raise CheckpointError(

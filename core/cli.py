@@ -102,11 +102,19 @@ def add_config_options(
         base, optional = _base_type(f.tp)
         where = f"{f.owner.__name__}.{f.name}"
         if base is bool:
-            parser.add_argument(flag, dest=prefix + path, action=argparse.BooleanOptionalAction,
-                                default=argparse.SUPPRESS, help=f"{where}{shown}")
+            parser.add_argument(
+                flag,
+                dest=prefix + path,
+                action=argparse.BooleanOptionalAction,
+                default=argparse.SUPPRESS,
+                help=f"{where}{shown}",
+            )
         else:
             parser.add_argument(
-                flag, dest=prefix + path, default=argparse.SUPPRESS, metavar=f.name.upper(),
+                flag,
+                dest=prefix + path,
+                default=argparse.SUPPRESS,
+                metavar=f.name.upper(),
                 type=_option_type(f.owner, f.name, f.tp, flag),
                 help=f"{where}{shown}" + (" ('none' allowed)" if optional else ""),
             )
@@ -141,8 +149,9 @@ def checked_value(cls: type, name: str, value: Any, label: str) -> Any:
     return value
 
 
-def _number(kind: type, *, ge: float | None = None, gt: float | None = None,
-            le: float | None = None) -> Callable[[str], Any]:
+def _number(
+    kind: type, *, ge: float | None = None, gt: float | None = None, le: float | None = None
+) -> Callable[[str], Any]:
     """An argparse ``type`` for a plain int/float option with bounds (NaN and inf refused)."""
 
     def parse(text: str) -> Any:
@@ -152,8 +161,11 @@ def _number(kind: type, *, ge: float | None = None, gt: float | None = None,
             raise argparse.ArgumentTypeError(f"{text!r} is not a valid {kind.__name__}") from None
         if value != value or value in (float("inf"), float("-inf")):
             raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
-        for limit, ok, op in ((ge, lambda: value >= ge, ">="), (gt, lambda: value > gt, ">"),
-                              (le, lambda: value <= le, "<=")):
+        for limit, ok, op in (
+            (ge, lambda: value >= ge, ">="),
+            (gt, lambda: value > gt, ">"),
+            (le, lambda: value <= le, "<="),
+        ):
             if limit is not None and not ok():
                 raise argparse.ArgumentTypeError(f"must be {op} {limit}, got {text}")
         return value
@@ -163,7 +175,7 @@ def _number(kind: type, *, ge: float | None = None, gt: float | None = None,
 
 def given(ns: argparse.Namespace, prefix: str) -> dict[str, Any]:
     """The options with ``prefix`` that the user gave, without the prefix."""
-    return {k[len(prefix):]: v for k, v in vars(ns).items() if k.startswith(prefix)}
+    return {k[len(prefix) :]: v for k, v in vars(ns).items() if k.startswith(prefix)}
 
 
 def split_options(pairs: Sequence[str], spec: Any) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -185,7 +197,9 @@ def split_options(pairs: Sequence[str], spec: Any) -> tuple[dict[str, Any], dict
             f = opt_fields[key]
             options[key] = checked_value(f.owner, f.name, parse_value(f.tp, value, key), key)
             continue
-        matches = [p for p in cfg_fields if p == key] or [p for p in cfg_fields if p.endswith("." + key)]
+        matches = [p for p in cfg_fields if p == key] or [
+            p for p in cfg_fields if p.endswith("." + key)
+        ]
         if len(matches) != 1:
             known = sorted(set(cfg_fields) | set(opt_fields))
             why = "is ambiguous" if matches else "is unknown"
@@ -207,10 +221,16 @@ def _train_common(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--dataset", help="dataset directory (with --resume: default the checkpoint's)")
     p.add_argument("--out", help="output directory (default out/train/METHOD)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its checkpoint.pt (exactly)")
-    p.add_argument("--progress-lines", action="store_true",
-                   help=f"print '{PROGRESS_PREFIX} <done> <total> <message>' lines on stderr")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its checkpoint.pt (exactly)",
+    )
+    p.add_argument(
+        "--progress-lines",
+        action="store_true",
+        help=f"print '{PROGRESS_PREFIX} <done> <total> <message>' lines on stderr",
+    )
     p.add_argument("--no-progress-bar", action="store_true", help="no tqdm bar")
     group = p.add_argument_group("trainer options")
     add_config_options(group, TrainConfig, "train.", skip=("out", "progress_bar"))
@@ -226,8 +246,11 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    train = sub.add_parser("train", help="train a method (python -m core train METHOD --help)",
-                           description="Train a registered method with the shared trainer.")
+    train = sub.add_parser(
+        "train",
+        help="train a method (python -m core train METHOD --help)",
+        description="Train a registered method with the shared trainer.",
+    )
     if methods is None:
         train.add_argument("method", metavar="METHOD")
         train.add_argument("rest", nargs=argparse.REMAINDER)
@@ -237,36 +260,48 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
 
         for name in methods:
             spec = get_method(name)
-            mp = msub.add_parser(name, help=(spec.__doc__ or name).strip().splitlines()[0],
-                                 description=f"Train {name}. Trainer options hold the optimiser "
-                                 f"(defaults: the method's {spec.train_defaults}); method options set "
-                                 f"fields of {spec.config_cls.__name__} by concern (--model.*, ...).")
+            mp = msub.add_parser(
+                name,
+                help=(spec.__doc__ or name).strip().splitlines()[0],
+                description=f"Train {name}. Trainer options hold the optimiser "
+                f"(defaults: the method's {spec.train_defaults}); method options set "
+                f"fields of {spec.config_cls.__name__} by concern (--model.*, ...).",
+            )
             _train_common(mp)
 
             add_config_options(
                 mp.add_argument_group(f"{name} options ({spec.config_cls.__name__})"),
-                spec.config_cls, "method.",
+                spec.config_cls,
+                "method.",
             )
 
     rec = sub.add_parser(
-        "reconstruct", help="reconstruct instances into bundles",
+        "reconstruct",
+        help="reconstruct instances into bundles",
         description="Reconstruct instances with a trained model and write one bundle each. "
         "With --instance ID the --out directory is the bundle; with several instances or "
         "--split, --out holds one bundle per instance at OUT/<class>/<instance>.",
     )
     _checkpoint_args(rec)
     which = rec.add_mutually_exclusive_group(required=True)
-    which.add_argument("--instance", action="append", metavar="ID", help="<class>/<instance> (repeatable)")
+    which.add_argument(
+        "--instance", action="append", metavar="ID", help="<class>/<instance> (repeatable)"
+    )
     which.add_argument("--split", choices=("train", "val", "test"))
     rec.add_argument("--out", required=True, help="bundle directory (see above)")
-    rec.add_argument("--no-metrics", action="store_true", help="skip metrics (bundle.json metrics {})")
-    rec.add_argument("--preview-view", type=_number(int, ge=0), default=0,
-                     help="source view of preview.png")
-    rec.add_argument("--n-samples", type=_number(int, ge=1), default=100_000,
-                     help="mesh samples for metrics")
+    rec.add_argument(
+        "--no-metrics", action="store_true", help="skip metrics (bundle.json metrics {})"
+    )
+    rec.add_argument(
+        "--preview-view", type=_number(int, ge=0), default=0, help="source view of preview.png"
+    )
+    rec.add_argument(
+        "--n-samples", type=_number(int, ge=1), default=100_000, help="mesh samples for metrics"
+    )
 
     ev = sub.add_parser(
-        "eval", help="evaluate a checkpoint on a split (metrics.md, metrics.json)",
+        "eval",
+        help="evaluate a checkpoint on a split (metrics.md, metrics.json)",
         description="Reconstruct every instance of a split and write metrics.json and metrics.md: "
         "per-instance and mean IoU, Chamfer-L1, accuracy, completeness, normal consistency and "
         "F-score at 0.5%%, 1%% and 2%% (canonical frame, as in the ONet/ConvONet evaluation).",
@@ -274,15 +309,21 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     _checkpoint_args(ev)
     ev.add_argument("--split", default="test", choices=("train", "val", "test"))
     ev.add_argument("--out", required=True, help="directory for metrics.json and metrics.md")
-    ev.add_argument("--n-samples", type=_number(int, ge=1), default=100_000,
-                    help="mesh samples per instance")
-    ev.add_argument("--max-instances", type=_number(int, ge=1),
-                    help="evaluate only the first N instances")
-    ev.add_argument("--bundles", action="store_true", help="also write a bundle per instance "
-                    "under OUT/bundles/<class>/<instance>")
+    ev.add_argument(
+        "--n-samples", type=_number(int, ge=1), default=100_000, help="mesh samples per instance"
+    )
+    ev.add_argument(
+        "--max-instances", type=_number(int, ge=1), help="evaluate only the first N instances"
+    )
+    ev.add_argument(
+        "--bundles",
+        action="store_true",
+        help="also write a bundle per instance under OUT/bundles/<class>/<instance>",
+    )
 
     ex = sub.add_parser(
-        "export", help="textured mesh (glb, obj) from a bundle and its dataset's views",
+        "export",
+        help="textured mesh (glb, obj) from a bundle and its dataset's views",
         description="Decimate the bundle's mesh, UV-unwrap it (xatlas), bake colour from the "
         "source instance's views with a depth test, and write a new bundle at --out holding "
         "mesh.glb, mesh.obj + mesh.mtl + texture.png beside the original files.",
@@ -290,32 +331,57 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
     ex.add_argument("--bundle", required=True, help="reconstruction bundle directory")
     ex.add_argument("--dataset", help="dataset of the source views (default: the bundle's)")
     ex.add_argument("--out", required=True, help="output bundle directory (may be --bundle)")
-    ex.add_argument("--max-faces", type=_number(int, ge=4), default=20_000,
-                    help="decimate to this many faces")
-    ex.add_argument("--texture-size", type=_number(int, ge=16, le=16384), default=1024,
-                    help="atlas side in texels")
-    ex.add_argument("--depth-tolerance", type=_number(float, gt=0), default=1.0,
-                    help="visibility tolerance in pixel footprints")
-    ex.add_argument("--visibility", choices=("dataset", "mesh"), default="dataset",
-                    help="depth maps for the visibility test: the dataset's (default) or the "
-                    "mesh's own (for reconstructions far from the true surface)")
-    ex.add_argument("--views", type=_number(int, ge=0), nargs="+",
-                    help="source view indices to bake from")
+    ex.add_argument(
+        "--max-faces", type=_number(int, ge=4), default=20_000, help="decimate to this many faces"
+    )
+    ex.add_argument(
+        "--texture-size",
+        type=_number(int, ge=16, le=16384),
+        default=1024,
+        help="atlas side in texels",
+    )
+    ex.add_argument(
+        "--depth-tolerance",
+        type=_number(float, gt=0),
+        default=1.0,
+        help="visibility tolerance in pixel footprints",
+    )
+    ex.add_argument(
+        "--visibility",
+        choices=("dataset", "mesh"),
+        default="dataset",
+        help="depth maps for the visibility test: the dataset's (default) or the "
+        "mesh's own (for reconstructions far from the true surface)",
+    )
+    ex.add_argument(
+        "--views", type=_number(int, ge=0), nargs="+", help="source view indices to bake from"
+    )
     ex.add_argument("--progress-lines", action="store_true")
     return parser
 
 
 def _checkpoint_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, help="checkpoint.pt or model_best.pt")
-    p.add_argument("--dataset", help="dataset directory (default: the checkpoint's training dataset)")
+    p.add_argument(
+        "--dataset", help="dataset directory (default: the checkpoint's training dataset)"
+    )
     p.add_argument("--method", help="fail unless the checkpoint is of this method")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
     p.add_argument("--threads", type=_number(int, ge=1), help="torch CPU threads")
-    p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a method config field (e.g. threshold=0.3) or a reconstruction "
-                   "option (e.g. extraction=dense); repeatable")
-    p.add_argument("--progress-lines", action="store_true",
-                   help=f"print '{PROGRESS_PREFIX} <done> <total> <message>' lines on stderr")
+    p.add_argument(
+        "-o",
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a method config field (e.g. threshold=0.3) or a reconstruction "
+        "option (e.g. extraction=dense); repeatable",
+    )
+    p.add_argument(
+        "--progress-lines",
+        action="store_true",
+        help=f"print '{PROGRESS_PREFIX} <done> <total> <message>' lines on stderr",
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -344,11 +410,21 @@ def check_train_out(out: Path, dataset: Any) -> None:
 
     check_replaceable(out, _anything, "training run", inputs=(dataset.root,))
     ours = {LOG, CURVE, CONFIG, LAST, BEST}
-    foreign = sorted(p.name for p in out.iterdir()
-                     if p.name not in ours and not p.name.startswith(TMP_PREFIX)) if out.is_dir() else []
+    foreign = (
+        sorted(
+            p.name
+            for p in out.iterdir()
+            if p.name not in ours and not p.name.startswith(TMP_PREFIX)
+        )
+        if out.is_dir()
+        else []
+    )
     if foreign:
-        raise OutputError(out, f"holds files a training run did not write ({', '.join(foreign[:3])}"
-                          f"{', ...' if len(foreign) > 3 else ''}); choose a new or empty --out")
+        raise OutputError(
+            out,
+            f"holds files a training run did not write ({', '.join(foreign[:3])}"
+            f"{', ...' if len(foreign) > 3 else ''}); choose a new or empty --out",
+        )
 
 
 def _get_path(doc: dict[str, Any], path: str) -> Any:
@@ -378,8 +454,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         doc = load_checkpoint(ckpt, method=spec.name, require_kind="last")
         # Re-running the original command with --resume is fine; changing a setting is not.
         saved_train, saved_method = doc["train_config"], doc["method_config"]
-        fixed = sorted(k for k, v in train_opts.items()
-                       if k not in RUNTIME_FIELDS and saved_train.get(k) != v)
+        fixed = sorted(
+            k for k, v in train_opts.items() if k not in RUNTIME_FIELDS and saved_train.get(k) != v
+        )
         fixed += sorted(k for k, v in method_opts.items() if _get_path(saved_method, k) != v)
         train_opts = {k: v for k, v in train_opts.items() if k in RUNTIME_FIELDS}
         if fixed:
@@ -400,11 +477,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     best = summary["best"]
     best_text = (
         f"best val {best['metric']} {best['value']:.4f} at iteration {best['iteration']}"
-        if best["value"] is not None else "no validation split"
+        if best["value"] is not None
+        else "no validation split"
     )
-    print(f"trained {spec.name} to iteration {summary['iterations']} "
-          f"({summary['iterations_per_second']:.2f} it/s this session); {best_text}; "
-          f"checkpoint {summary['checkpoint']}")
+    print(
+        f"trained {spec.name} to iteration {summary['iterations']} "
+        f"({summary['iterations_per_second']:.2f} it/s this session); {best_text}; "
+        f"checkpoint {summary['checkpoint']}"
+    )
     return 0
 
 
@@ -418,8 +498,9 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     trained = load_trained(args.checkpoint, args.device, method=args.method)
-    dataset = _open_dataset(args.dataset, trained.checkpoint.get("dataset", {}).get("root"),
-                            args.command)
+    dataset = _open_dataset(
+        args.dataset, trained.checkpoint.get("dataset", {}).get("root"), args.command
+    )
     config_over, option_over = split_options(args.option, trained.spec)
     config = replace_paths(trained.config, config_over)
     options = replace_paths(trained.spec.options_cls(), option_over)
@@ -438,9 +519,17 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     targets = evaluate.bundle_targets(Path(args.out), dataset, instances, single)
     evaluate.prepare(trained, instances, config, options, args.preview_view)
     evaluate.reconstruct_instances(
-        trained, dataset, instances, targets, config, options, with_metrics=not args.no_metrics,
-        n_samples=args.n_samples, preview_view=args.preview_view,
-        progress=progress_printer(args.progress_lines), report=print,
+        trained,
+        dataset,
+        instances,
+        targets,
+        config,
+        options,
+        with_metrics=not args.no_metrics,
+        n_samples=args.n_samples,
+        preview_view=args.preview_view,
+        progress=progress_printer(args.progress_lines),
+        report=print,
     )
     return 0
 
@@ -456,8 +545,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CLIError(f"{dataset.root}: split {args.split!r} holds no instances")
     out = Path(args.out)
     doc = evaluate.evaluate_instances(
-        trained, dataset, instances, args.split, config, options, out, n_samples=args.n_samples,
-        bundles=args.bundles, checkpoint=args.checkpoint,
+        trained,
+        dataset,
+        instances,
+        args.split,
+        config,
+        options,
+        out,
+        n_samples=args.n_samples,
+        bundles=args.bundles,
+        checkpoint=args.checkpoint,
         progress=progress_printer(args.progress_lines),
     )
     m = doc["mean"]
@@ -465,10 +562,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     def show(key: str) -> str:
         return "n/a" if m.get(key) is None else f"{m[key]:.4f}"
 
-    shown = ", ".join(f"{title} {show(key)}" for key, title in evaluate.eval_columns(doc["produces"])
-                      if key in ("iou", "chamfer_l1", "normal_consistency", "fscore@0.01", "psnr", "ssim"))
-    print(f"{trained.spec.name} on {args.split} ({len(doc['instances'])} instances, {doc['n_empty']} "
-          f"empty; means over the non-empty): {shown} -> {out / 'metrics.md'}")
+    shown = ", ".join(
+        f"{title} {show(key)}"
+        for key, title in evaluate.eval_columns(doc["produces"])
+        if key in ("iou", "chamfer_l1", "normal_consistency", "fscore@0.01", "psnr", "ssim")
+    )
+    print(
+        f"{trained.spec.name} on {args.split} ({len(doc['instances'])} instances, {doc['n_empty']} "
+        f"empty; means over the non-empty): {shown} -> {out / 'metrics.md'}"
+    )
     return 0
 
 
@@ -480,16 +582,29 @@ def cmd_export(args: argparse.Namespace) -> int:
     dataset = _open_dataset(args.dataset, bundle.source.get("dataset"), "export")
     progress = progress_printer(args.progress_lines)
     result = write_textured_bundle(
-        bundle, dataset, args.out, max_faces=args.max_faces, texture_size=args.texture_size,
-        depth_tolerance_px=args.depth_tolerance, views=args.views, progress=progress,
+        bundle,
+        dataset,
+        args.out,
+        max_faces=args.max_faces,
+        texture_size=args.texture_size,
+        depth_tolerance_px=args.depth_tolerance,
+        views=args.views,
+        progress=progress,
         visibility=args.visibility,
     )
-    print(f"textured {result['faces']} faces ({result['coverage'] * 100:.1f}% of texels seen) "
-          f"in {result['seconds']['total']:.1f} s -> {args.out}")
+    print(
+        f"textured {result['faces']} faces ({result['coverage'] * 100:.1f}% of texels seen) "
+        f"in {result['seconds']['total']:.1f} s -> {args.out}"
+    )
     return 0
 
 
-COMMANDS = {"train": cmd_train, "reconstruct": cmd_reconstruct, "eval": cmd_eval, "export": cmd_export}
+COMMANDS = {
+    "train": cmd_train,
+    "reconstruct": cmd_reconstruct,
+    "eval": cmd_eval,
+    "export": cmd_export,
+}
 
 
 def _fail(e: BaseException, argv: Sequence[str]) -> int:
@@ -509,7 +624,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from datagen.dataset import DatasetError
 
     errors: tuple[type[BaseException], ...] = (
-        CLIError, DatasetError, CheckpointError, RegistryError, DeviceError,
+        CLIError,
+        DatasetError,
+        CheckpointError,
+        RegistryError,
+        DeviceError,
     )
     try:
         methods = None

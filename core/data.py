@@ -183,7 +183,9 @@ class OccupancyDataset(TorchDataset):
         if self.n_points is None:
             points, occ = s.points, s.occupancies
         else:
-            sel = rng.choice(len(s.points), size=self.n_points, replace=self.n_points > len(s.points))
+            sel = rng.choice(
+                len(s.points), size=self.n_points, replace=self.n_points > len(s.points)
+            )
             points, occ = s.points[sel], s.occupancies[sel]
         inputs = noisy_subsample(s.surface, self.n_inputs, self.input_noise, rng)
         return {
@@ -234,7 +236,9 @@ class PosedViewsDataset(TorchDataset):
             chosen = range(n_views) if views is None else views
             for v in chosen:
                 if not 0 <= v < n_views:
-                    raise DatasetError(inst.path("cameras.json"), f"has no view {v} ({n_views} views)")
+                    raise DatasetError(
+                        inst.path("cameras.json"), f"has no view {v} ({n_views} views)"
+                    )
                 if inst.views()[v].rgb is None:
                     raise DatasetError(inst.path("cameras.json"), f"views[{v}] has no rgb image")
                 self.items.append((i, v))
@@ -314,4 +318,6 @@ class StreamBatchSampler(Sampler):
 
 def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     """Move the tensors of a collated batch to ``device`` (other values unchanged)."""
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    return {
+        k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()
+    }

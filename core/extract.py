@@ -71,8 +71,10 @@ def grid_memory_problem(points_per_axis: int, available: int | None = None) -> s
     have = available_memory_bytes() if available is None else available
     if need <= have:
         return None
-    return (f"a {points_per_axis}^3 extraction grid needs about {need / 2**30:.1f} GiB, "
-            f"{have / 2**30:.1f} GiB are available; lower the resolution")
+    return (
+        f"a {points_per_axis}^3 extraction grid needs about {need / 2**30:.1f} GiB, "
+        f"{have / 2**30:.1f} GiB are available; lower the resolution"
+    )
 
 
 def lattice_to_world(index: np.ndarray, n_cells: int, box_size: float = 1.1) -> np.ndarray:
@@ -139,7 +141,10 @@ def marching_cubes(
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     spacing = tuple(box_size / (s - 1) for s in values.shape)
     verts, faces, _, _ = measure.marching_cubes(
-        padded, level=threshold, spacing=spacing, gradient_direction="descent",
+        padded,
+        level=threshold,
+        spacing=spacing,
+        gradient_direction="descent",
         allow_degenerate=False,
     )
     # skimage's winding (checked on a sphere: negative signed volume) puts the normals into the

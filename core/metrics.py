@@ -58,9 +58,14 @@ def pointcloud_metrics(
         raise ValueError("ground-truth point cloud is empty")
     if len(pred_points) == 0:
         out = {
-            "accuracy": _EMPTY_DISTANCE, "completeness": _EMPTY_DISTANCE,
-            "chamfer_l1": _EMPTY_DISTANCE, "accuracy_l2": 3.0, "completeness_l2": 3.0,
-            "chamfer_l2": 3.0, "normal_accuracy": 0.0, "normal_completeness": 0.0,
+            "accuracy": _EMPTY_DISTANCE,
+            "completeness": _EMPTY_DISTANCE,
+            "chamfer_l1": _EMPTY_DISTANCE,
+            "accuracy_l2": 3.0,
+            "completeness_l2": 3.0,
+            "chamfer_l2": 3.0,
+            "normal_accuracy": 0.0,
+            "normal_completeness": 0.0,
             "normal_consistency": 0.0,
         }
         for tau in thresholds:
@@ -184,6 +189,4 @@ def ssim(img_a: np.ndarray, img_b: np.ndarray) -> float:
     """Structural similarity of two [0, 1] images (scikit-image defaults: 7x7 uniform window)."""
     a, b = _check_images(img_a, img_b)
     channel_axis = -1 if a.ndim == 3 else None
-    return float(
-        skmetrics.structural_similarity(a, b, data_range=1.0, channel_axis=channel_axis)
-    )
+    return float(skmetrics.structural_similarity(a, b, data_range=1.0, channel_axis=channel_axis))

@@ -48,8 +48,9 @@ def training_curve(
     ax.grid(alpha=0.3)
     if val:
         ax2 = ax.twinx()
-        ax2.plot([v[0] for v in val], [v[1] for v in val], "o-", color="tab:orange", ms=3,
-                 label=key)
+        ax2.plot(
+            [v[0] for v in val], [v[1] for v in val], "o-", color="tab:orange", ms=3, label=key
+        )
         ax2.set_ylabel(key, color="tab:orange")
     fig.tight_layout()
     buf = io.BytesIO()

@@ -62,7 +62,15 @@ INPUTS = ("points", "pointcloud", "views", "mesh")
 #: What a reconstruction may hold: a mesh (canonical frame), images (the instance's views).
 OUTPUTS = ("mesh", "images")
 #: The settings ``train_defaults`` may give (every other trainer setting is the user's).
-OPTIMISER_SETTINGS = ("optimizer", "lr", "lr_schedule", "lr_step", "lr_gamma", "weight_decay", "batch_size")
+OPTIMISER_SETTINGS = (
+    "optimizer",
+    "lr",
+    "lr_schedule",
+    "lr_step",
+    "lr_gamma",
+    "weight_decay",
+    "batch_size",
+)
 
 
 class RegistryError(ValueError):
@@ -144,8 +152,12 @@ class MethodSpec:
         """Raise :class:`RegistryError` for settings that cannot run (a grid that cannot fit in
         memory), before any work starts. Field bounds are checked already (:func:`check_config`)."""
 
-    def evaluate(self, instance: Instance, reconstruction: Reconstruction, n_samples: int = 100_000,
-                 ) -> dict[str, Any]:
+    def evaluate(
+        self,
+        instance: Instance,
+        reconstruction: Reconstruction,
+        n_samples: int = 100_000,
+    ) -> dict[str, Any]:
         """Metrics of one reconstruction against the instance's ground truth: mesh metrics when
         the method produces a mesh, PSNR/SSIM when it produces images (both for both)."""
         from core.evaluate import image_scores, mesh_scores
@@ -170,14 +182,19 @@ def register_method(name: str) -> Callable[[type[MethodSpec]], type[MethodSpec]]
 
     def decorate(cls: type[MethodSpec]) -> type[MethodSpec]:
         if not (isinstance(cls, type) and issubclass(cls, MethodSpec)):
-            raise RegistryError(f"register_method({name!r}) needs a MethodSpec subclass, got {cls!r}")
+            raise RegistryError(
+                f"register_method({name!r}) needs a MethodSpec subclass, got {cls!r}"
+            )
         if cls.val_mode not in VAL_MODES:
             raise RegistryError(f"method {name!r}: val_mode must be one of {VAL_MODES}")
         for attr in ("config_cls", "options_cls"):
             if not dataclasses.is_dataclass(getattr(cls, attr)):
                 raise RegistryError(f"method {name!r}: {attr} must be a dataclass")
-        for attr, allowed in (("train_inputs", INPUTS), ("reconstruct_inputs", INPUTS),
-                              ("produces", OUTPUTS)):
+        for attr, allowed in (
+            ("train_inputs", INPUTS),
+            ("reconstruct_inputs", INPUTS),
+            ("produces", OUTPUTS),
+        ):
             bad = sorted(set(getattr(cls, attr)) - set(allowed))
             if bad:
                 raise RegistryError(f"method {name!r}: {attr} {bad} not in {allowed}")
@@ -185,8 +202,10 @@ def register_method(name: str) -> Callable[[type[MethodSpec]], type[MethodSpec]]
             raise RegistryError(f"method {name!r}: produces nothing (expected some of {OUTPUTS})")
         bad = sorted(set(cls.train_defaults) - set(OPTIMISER_SETTINGS))
         if bad:
-            raise RegistryError(f"method {name!r}: train_defaults {bad} are not optimiser settings "
-                                f"({', '.join(OPTIMISER_SETTINGS)})")
+            raise RegistryError(
+                f"method {name!r}: train_defaults {bad} are not optimiser settings "
+                f"({', '.join(OPTIMISER_SETTINGS)})"
+            )
         existing = _REGISTRY.get(name)
         # Re-importing the same module (importlib.reload, pytest) re-registers the same class name.
         if existing is not None and type(existing).__qualname__ != cls.__qualname__:
@@ -240,7 +259,9 @@ def get_method(name: str) -> MethodSpec:
     spec = _REGISTRY.get(name)
     module = f"{METHODS_PACKAGE}.{name.replace('-', '_')}"
     if spec is None and module in _IMPORT_ERRORS:
-        raise RegistryError(f"method {name!r}: its module {module} failed to import: {_IMPORT_ERRORS[module]}")
+        raise RegistryError(
+            f"method {name!r}: its module {module} failed to import: {_IMPORT_ERRORS[module]}"
+        )
     if spec is None:
         msg = f"unknown method {name!r}; available: {', '.join(sorted(_REGISTRY)) or 'none'}"
         if _IMPORT_ERRORS:
@@ -269,8 +290,14 @@ def field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls) if f.init}
 
 
-def bounded(default: Any, *, ge: float | None = None, gt: float | None = None,
-            le: float | None = None, lt: float | None = None) -> Any:
+def bounded(
+    default: Any,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> Any:
     """A dataclass field with a default and numeric bounds, checked by :func:`check_value` when
     the CLI parses it and by :func:`check_config` for a whole config (None values pass: they mean
     "not set")."""
@@ -293,7 +320,9 @@ def check_value(cls: type, name: str, value: Any) -> str | None:
     for op, limit in meta.get("bounds", {}).items():
         if limit is None:
             continue
-        ok = {"ge": value >= limit, "gt": value > limit, "le": value <= limit, "lt": value < limit}[op]
+        ok = {"ge": value >= limit, "gt": value > limit, "le": value <= limit, "lt": value < limit}[
+            op
+        ]
         if not ok:
             return f"must be {_BOUND_TEXT[op]} {limit}, got {value!r}"
     return None
@@ -359,8 +388,12 @@ def config_fields(cls: type, prefix: str = "") -> dict[str, ConfigField]:
         if _is_config_class(tp):
             out.update(config_fields(tp, f"{prefix}{f.name}."))
         else:
-            default = f.default if f.default is not dataclasses.MISSING else (
-                f.default_factory() if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
+            default = (
+                f.default
+                if f.default is not dataclasses.MISSING
+                else (
+                    f.default_factory() if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
+                )
             )
             out[prefix + f.name] = ConfigField(prefix + f.name, cls, f.name, tp, default)
     return out

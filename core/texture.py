@@ -139,14 +139,20 @@ def blackman_harris_weights(width: float, supersample: int) -> tuple[np.ndarray,
     # Sub-pixel s i + s // 2 + j has its centre this far from pixel i's centre, in pixels.
     x = (j + 0.5) / s if s % 2 == 0 else j / s
     phase = 2.0 * np.pi * (x / support + 0.5)
-    w = (0.35875 - 0.48829 * np.cos(phase) + 0.14128 * np.cos(2 * phase)
-         - 0.01168 * np.cos(3 * phase))
+    w = (
+        0.35875
+        - 0.48829 * np.cos(phase)
+        + 0.14128 * np.cos(2 * phase)
+        - 0.01168 * np.cos(3 * phase)
+    )
     w[np.abs(x) >= support / 2] = 0.0
     keep = w > 0
     return j[keep], w[keep] / w[keep].sum()
 
 
-def downsample(image: np.ndarray, supersample: int, filter_width: float | None = None) -> np.ndarray:
+def downsample(
+    image: np.ndarray, supersample: int, filter_width: float | None = None
+) -> np.ndarray:
     """(s H, s W, C) -> (H, W, C): the box mean over each pixel's s x s sub-pixels, or with
     ``filter_width`` Cycles' Blackman-Harris pixel filter (:func:`blackman_harris_weights`;
     zero outside the image)."""
@@ -165,7 +171,9 @@ def downsample(image: np.ndarray, supersample: int, filter_width: float | None =
     return sum(wk * tmp[:, cols + jk] for jk, wk in zip(j, w, strict=True))
 
 
-def _render_rgba(vertices, faces, K, c2w, width, height, supersample, filter_width, shade) -> np.ndarray:
+def _render_rgba(
+    vertices, faces, K, c2w, width, height, supersample, filter_width, shade
+) -> np.ndarray:
     s = int(supersample)
     if s < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
@@ -184,7 +192,8 @@ def _render_rgba(vertices, faces, K, c2w, width, height, supersample, filter_wid
         wide = downsample(pre, s, filter_width)
         inside = box[..., 3:] > 1e-9
         colour = np.where(inside, box[..., :3], wide[..., :3]) / np.maximum(
-            np.where(inside, box[..., 3:], wide[..., 3:]), 1e-12)
+            np.where(inside, box[..., 3:], wide[..., 3:]), 1e-12
+        )
         out = np.concatenate([colour * wide[..., 3:], wide[..., 3:]], axis=-1)
     a = out[..., 3:]
     straight = np.divide(out[..., :3], a, out=np.zeros_like(out[..., :3]), where=a > 1e-12)
@@ -220,8 +229,17 @@ def render_textured_rgba(
     if tex.dtype == np.uint8:
         tex = tex.astype(np.float64) / 255.0
     tex = tex[..., :3]
-    return _render_rgba(vertices, faces, K, c2w, width, height, supersample, filter_width,
-                        lambda raster: sample_texture(tex, interpolate(raster, faces, uv)))
+    return _render_rgba(
+        vertices,
+        faces,
+        K,
+        c2w,
+        width,
+        height,
+        supersample,
+        filter_width,
+        lambda raster: sample_texture(tex, interpolate(raster, faces, uv)),
+    )
 
 
 def render_textured(
@@ -244,12 +262,24 @@ def render_textured(
     pixel centres the mesh covers, without supersampling). For comparisons with the dataset's
     Cycles renders use ``supersample=4`` and the dataset's ``filter_width`` (:func:`view_filter_width`).
     """
-    rgba = render_textured_rgba(vertices, faces, uv, texture, K, c2w, width, height,
-                                supersample=supersample, filter_width=filter_width)
+    rgba = render_textured_rgba(
+        vertices,
+        faces,
+        uv,
+        texture,
+        K,
+        c2w,
+        width,
+        height,
+        supersample=supersample,
+        filter_width=filter_width,
+    )
     return over_background(rgba, background), rgba[..., 3] >= 0.5
 
 
-def over_background(rgba: np.ndarray, background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
+def over_background(
+    rgba: np.ndarray, background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+) -> np.ndarray:
     """(H, W, 4) float straight-alpha RGBA -> (H, W, 3) over ``background``, blended in sRGB
     like :func:`datagen.dataset.composite`."""
     a = rgba[..., 3:]
@@ -300,7 +330,9 @@ def load_view_images(instance: Any, indices: list[int] | None = None) -> list[Vi
 # Decimation, unwrapping, baking
 
 
-def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+def decimate(
+    vertices: np.ndarray, faces: np.ndarray, max_faces: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Quadric decimation (fast_simplification) to at most about ``max_faces`` faces; meshes
     already that small come back unchanged."""
     vertices = np.asarray(vertices, dtype=np.float64)
@@ -326,14 +358,18 @@ class UVMesh:
     source: np.ndarray
 
 
-def unwrap(vertices: np.ndarray, faces: np.ndarray, resolution: int = 1024, padding: int = 2) -> UVMesh:
+def unwrap(
+    vertices: np.ndarray, faces: np.ndarray, resolution: int = 1024, padding: int = 2
+) -> UVMesh:
     """UV-unwrap with xatlas, packing charts for a ``resolution``^2 atlas with ``padding`` texels
     between charts."""
     import xatlas
 
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.ascontiguousarray(vertices, dtype=np.float32),
-                   np.ascontiguousarray(faces, dtype=np.uint32))
+    atlas.add_mesh(
+        np.ascontiguousarray(vertices, dtype=np.float32),
+        np.ascontiguousarray(faces, dtype=np.uint32),
+    )
     pack = xatlas.PackOptions()
     pack.resolution = int(resolution)
     pack.padding = int(padding)
@@ -438,15 +474,22 @@ def bake_points(
         depth_map = view.depth if opt.visibility == "dataset" else None
         if depth_map is None:
             if k not in own_depth:
-                own_depth[k] = rasterize_mesh(vertices, faces, view.K, view.c2w, view.width,
-                                              view.height).depth
+                own_depth[k] = rasterize_mesh(
+                    vertices, faces, view.K, view.c2w, view.width, view.height
+                ).depth
             depth_map = own_depth[k]
         pix, z = cv.project(points, view.K, view.c2w)
         centre = np.asarray(view.c2w, dtype=np.float64)[:3, 3]
         to_cam = centre - points
         to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-12)
         cos = np.abs((normals * to_cam).sum(1))  # |.|: tolerate inward-wound reconstructions
-        inb = (z > 0) & (pix[:, 0] >= 0) & (pix[:, 0] < view.width) & (pix[:, 1] >= 0) & (pix[:, 1] < view.height)
+        inb = (
+            (z > 0)
+            & (pix[:, 0] >= 0)
+            & (pix[:, 0] < view.width)
+            & (pix[:, 1] >= 0)
+            & (pix[:, 1] < view.height)
+        )
         inb &= cos >= opt.min_cos
         idx = np.flatnonzero(inb)
         if len(idx) == 0:
@@ -508,8 +551,12 @@ def bake_points(
     return np.clip(colour, 0.0, 1.0), seen, used
 
 
-def fill_unseen(points: np.ndarray, colour: np.ndarray, seen: np.ndarray,
-                fallback: tuple[float, float, float] = (0.5, 0.5, 0.5)) -> np.ndarray:
+def fill_unseen(
+    points: np.ndarray,
+    colour: np.ndarray,
+    seen: np.ndarray,
+    fallback: tuple[float, float, float] = (0.5, 0.5, 0.5),
+) -> np.ndarray:
     """Points no view saw take the colour of the nearest seen point in 3D (``fallback`` when
     none was seen)."""
     from scipy.spatial import cKDTree
@@ -541,8 +588,9 @@ def bake_texture(
     texel (a gutter, so bilinear filtering at chart borders does not pull in black)."""
     from scipy import ndimage
 
-    options = BakeOptions(depth_tolerance_px, slope_tolerance, min_cos, visibility, reweight,
-                          outlier_scale)
+    options = BakeOptions(
+        depth_tolerance_px, slope_tolerance, min_cos, visibility, reweight, outlier_scale
+    )
     S = int(size)
     uv = mesh.uv
     tri_xy = np.stack([uv[:, 0] * S, (1.0 - uv[:, 1]) * S], axis=1)[mesh.faces]
@@ -559,8 +607,13 @@ def bake_texture(
         _, (iy, ix) = ndimage.distance_transform_edt(~chart, return_indices=True)
         tex = tex[iy, ix]
     texture = np.clip(np.round(tex * 255.0), 0, 255).astype(np.uint8)
-    return BakeResult(texture, int(chart.sum()), int(seen.sum()), used,
-                      {"coverage": float(seen.mean()) if len(seen) else 0.0})
+    return BakeResult(
+        texture,
+        int(chart.sum()),
+        int(seen.sum()),
+        used,
+        {"coverage": float(seen.mean()) if len(seen) else 0.0},
+    )
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -576,8 +629,12 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
 
 
-def bake_vertex_colours(vertices: np.ndarray, faces: np.ndarray, views: list[ViewImage],
-                        options: BakeOptions | None = None) -> np.ndarray:
+def bake_vertex_colours(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    views: list[ViewImage],
+    options: BakeOptions | None = None,
+) -> np.ndarray:
     """Per-vertex colours (V, 3) in [0, 1] by :func:`bake_points` at the vertices: no UVs, so
     detail finer than the mesh's edges is lost (the bench's baseline for the texture)."""
     v = np.asarray(vertices, dtype=np.float64)
@@ -597,8 +654,17 @@ def render_vertex_colours_rgba(
     filter_width: float | None = None,
 ) -> np.ndarray:
     """:func:`render_textured_rgba` for per-vertex colours (V, 3) instead of a texture."""
-    return _render_rgba(vertices, faces, K, c2w, width, height, supersample, filter_width,
-                        lambda raster: interpolate(raster, faces, colours))
+    return _render_rgba(
+        vertices,
+        faces,
+        K,
+        c2w,
+        width,
+        height,
+        supersample,
+        filter_width,
+        lambda raster: interpolate(raster, faces, colours),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -627,12 +693,12 @@ def obj_text(mesh: UVMesh, mtl_name: str = "mesh.mtl", material: str = "baked") 
 
 
 def mtl_text(texture_name: str = "texture.png", material: str = "baked") -> str:
-    return (
-        f"newmtl {material}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {texture_name}\n"
-    )
+    return f"newmtl {material}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {texture_name}\n"
 
 
-def write_textured(mesh: UVMesh, texture: np.ndarray, directory: str | os.PathLike[str]) -> dict[str, str]:
+def write_textured(
+    mesh: UVMesh, texture: np.ndarray, directory: str | os.PathLike[str]
+) -> dict[str, str]:
     """Write mesh.glb, mesh.obj, mesh.mtl and texture.png into ``directory`` (each atomically).
 
     Returns the bundle ``files`` entries: {"mesh_glb", "mesh_obj", "mesh_mtl", "texture"}.
@@ -649,8 +715,12 @@ def write_textured(mesh: UVMesh, texture: np.ndarray, directory: str | os.PathLi
     atomic_write_bytes(directory / "mesh.mtl", mtl_text().encode())
     glb = textured_trimesh(mesh, texture).export(file_type="glb")
     atomic_write_bytes(directory / "mesh.glb", glb)
-    return {"mesh_glb": "mesh.glb", "mesh_obj": "mesh.obj", "mesh_mtl": "mesh.mtl",
-            "texture": "texture.png"}
+    return {
+        "mesh_glb": "mesh.glb",
+        "mesh_obj": "mesh.obj",
+        "mesh_mtl": "mesh.mtl",
+        "texture": "texture.png",
+    }
 
 
 @dataclass
@@ -680,10 +750,18 @@ def texture_mesh(
     t1 = time.perf_counter()
     uvmesh = unwrap(v, f, resolution=size)
     t2 = time.perf_counter()
-    bake = bake_texture(uvmesh, views, size=size, depth_tolerance_px=depth_tolerance_px,
-                        visibility=visibility, reweight=reweight)
+    bake = bake_texture(
+        uvmesh,
+        views,
+        size=size,
+        depth_tolerance_px=depth_tolerance_px,
+        visibility=visibility,
+        reweight=reweight,
+    )
     t3 = time.perf_counter()
     return TexturedMesh(
-        uvmesh, bake, {"decimate": t1 - t0, "unwrap": t2 - t1, "bake": t3 - t2, "total": t3 - t0},
+        uvmesh,
+        bake,
+        {"decimate": t1 - t0, "unwrap": t2 - t1, "bake": t3 - t2, "total": t3 - t0},
         faces_in=len(faces),
     )

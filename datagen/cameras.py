@@ -59,7 +59,14 @@ def _pole_up(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
     return towards_target if elevation_deg > 0 else -towards_target
 
 
-def _pose(target: np.ndarray, u: np.ndarray, d: float, j: np.ndarray, azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+def _pose(
+    target: np.ndarray,
+    u: np.ndarray,
+    d: float,
+    j: np.ndarray,
+    azimuth_deg: float,
+    elevation_deg: float,
+) -> np.ndarray:
     eye = target + d * u
     aim = target + j
     forward = aim - eye
@@ -69,7 +76,9 @@ def _pose(target: np.ndarray, u: np.ndarray, d: float, j: np.ndarray, azimuth_de
     return cv.look_at(eye, aim, _pole_up(azimuth_deg, elevation_deg))
 
 
-def _check_ranges(n: int, distance: Sequence[float], elevation: Sequence[float], jitter: float) -> tuple[float, float, float, float]:
+def _check_ranges(
+    n: int, distance: Sequence[float], elevation: Sequence[float], jitter: float
+) -> tuple[float, float, float, float]:
     if n < 1:
         raise ValueError(f"need at least one view, got {n}")
     d0, d1 = (float(x) for x in distance)
@@ -77,9 +86,13 @@ def _check_ranges(n: int, distance: Sequence[float], elevation: Sequence[float],
     if not 0 < d0 <= d1:
         raise ValueError(f"distance range must satisfy 0 < min <= max, got {tuple(distance)}")
     if not -90.0 <= e0 <= e1 <= 90.0:
-        raise ValueError(f"elevation range must satisfy -90 <= min <= max <= 90, got {tuple(elevation)}")
+        raise ValueError(
+            f"elevation range must satisfy -90 <= min <= max <= 90, got {tuple(elevation)}"
+        )
     if jitter < 0 or np.sqrt(3.0) * jitter >= d0:
-        raise ValueError(f"jitter must be >= 0 and keep the look-at point in front of the camera, got {jitter}")
+        raise ValueError(
+            f"jitter must be >= 0 and keep the look-at point in front of the camera, got {jitter}"
+        )
     return d0, d1, e0, e1
 
 

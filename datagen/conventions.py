@@ -79,7 +79,9 @@ class BlenderCamera:
 
     def __post_init__(self) -> None:
         if self.sensor_fit not in SENSOR_FITS:
-            raise ConventionError(f"sensor_fit must be one of {SENSOR_FITS}, got {self.sensor_fit!r}")
+            raise ConventionError(
+                f"sensor_fit must be one of {SENSOR_FITS}, got {self.sensor_fit!r}"
+            )
 
     @property
     def width(self) -> int:
@@ -121,7 +123,9 @@ def blender_to_K(cam: BlenderCamera) -> tuple[np.ndarray, int, int]:
     return K, W, H
 
 
-def K_to_blender(K: np.ndarray, width: int, height: int, sensor_width: float = 36.0) -> BlenderCamera:
+def K_to_blender(
+    K: np.ndarray, width: int, height: int, sensor_width: float = 36.0
+) -> BlenderCamera:
     """A Blender camera (explicit HORIZONTAL fit, 100 %) whose intrinsics are exactly ``K``.
 
     Non-square pixels (fx != fy) become a pixel aspect; Blender wants both aspects >= 1.
@@ -274,7 +278,9 @@ def pose_without_scale(T: Any, tol: float = 1e-4) -> tuple[np.ndarray, np.ndarra
     R = T[:3, :3] / scale
     shear = np.abs(R.T @ R - np.eye(3)).max()
     if shear > tol:
-        raise ConventionError(f"the axes are not perpendicular (a sheared matrix; deviation {shear:.3g} > {tol:g})")
+        raise ConventionError(
+            f"the axes are not perpendicular (a sheared matrix; deviation {shear:.3g} > {tol:g})"
+        )
     if np.linalg.det(R) < 0:
         raise ConventionError("the matrix mirrors (negative scale, det < 0)")
     out = np.array(T)
@@ -329,8 +335,13 @@ def transform_pose(c2w: np.ndarray, A: np.ndarray) -> np.ndarray:
     if not det > 0:
         raise ConventionError("transform_pose: the transform must keep orientation (det > 0)")
     R = A[:3, :3] / np.cbrt(det)
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.abs(A[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-12:
-        raise ConventionError("transform_pose: the transform must be a rotation, a uniform scale and a translation")
+    if (
+        np.abs(R.T @ R - np.eye(3)).max() > 1e-9
+        or np.abs(A[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-12
+    ):
+        raise ConventionError(
+            "transform_pose: the transform must be a rotation, a uniform scale and a translation"
+        )
     c2w = np.asarray(c2w, dtype=np.float64)
     out = np.eye(4)
     out[:3, :3] = R @ c2w[:3, :3]
@@ -375,7 +386,9 @@ def canonical_frame(vertices: np.ndarray) -> tuple[np.ndarray, float]:
     lo, hi = v.min(axis=0), v.max(axis=0)
     scale = float((hi - lo).max())
     if not scale > 0:
-        raise ConventionError("canonical_frame: every vertex lies in one point (bounding box of size 0)")
+        raise ConventionError(
+            "canonical_frame: every vertex lies in one point (bounding box of size 0)"
+        )
     return (lo + hi) / 2.0, scale
 
 

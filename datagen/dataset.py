@@ -96,7 +96,9 @@ def check_instance_id(instance_id: Any, path: str | os.PathLike[str]) -> str:
 
 
 def resolve_inside(
-    root: str | os.PathLike[str], relative: str | os.PathLike[str], source: str | os.PathLike[str],
+    root: str | os.PathLike[str],
+    relative: str | os.PathLike[str],
+    source: str | os.PathLike[str],
     what: str = "path",
 ) -> Path:
     """``root / relative`` after symlinks, refusing anything that resolves outside ``root``.
@@ -108,12 +110,16 @@ def resolve_inside(
     root = Path(root)
     rel = Path(relative)
     if rel.is_absolute() or ".." in rel.parts:
-        raise DatasetError(source, f"{what} {str(relative)!r} must be a relative path inside {root}")
+        raise DatasetError(
+            source, f"{what} {str(relative)!r} must be a relative path inside {root}"
+        )
     joined = root / rel
     real_root = root.resolve()
     real = joined.resolve()
     if real != real_root and not real.is_relative_to(real_root):
-        raise DatasetError(source, f"{what} {str(relative)!r} resolves to {real}, outside {real_root}")
+        raise DatasetError(
+            source, f"{what} {str(relative)!r} resolves to {real}, outside {real_root}"
+        )
     return joined
 
 
@@ -133,7 +139,9 @@ def _umask() -> int:
     return old
 
 
-def make_temp_file(directory: str | os.PathLike[str], prefix: str = TMP_PREFIX, suffix: str = "") -> tuple[int, str]:
+def make_temp_file(
+    directory: str | os.PathLike[str], prefix: str = TMP_PREFIX, suffix: str = ""
+) -> tuple[int, str]:
     """``tempfile.mkstemp`` whose file gets the mode a plain ``open`` would give (0666 & ~umask),
     not mkstemp's 0600: datasets on shared filesystems stay readable by the group."""
     fd, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=directory)
@@ -171,7 +179,9 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
 
 
 def check_replaceable(
-    final: str | os.PathLike[str], owned: Callable[[Path], bool], what: str,
+    final: str | os.PathLike[str],
+    owned: Callable[[Path], bool],
+    what: str,
     inputs: tuple[str | os.PathLike[str], ...] = (),
 ) -> Path:
     """Refuse (:class:`OutputError`) an output folder a command may not write.
@@ -191,7 +201,9 @@ def check_replaceable(
         if src_real.is_relative_to(real):
             raise OutputError(final, f"contains the input {src}; write the {what} somewhere else")
     if final.is_symlink() or (final.exists() and not final.is_dir()):
-        raise OutputError(final, f"exists and is not a folder; refusing to replace it with a {what}")
+        raise OutputError(
+            final, f"exists and is not a folder; refusing to replace it with a {what}"
+        )
     if final.is_dir() and any(final.iterdir()) and not owned(final):
         raise OutputError(
             final,
@@ -278,7 +290,9 @@ def read_json(path: str | os.PathLike[str]) -> Any:
     except UnicodeDecodeError as e:
         raise DatasetError(path, f"not UTF-8 text ({e})") from None
     except json.JSONDecodeError as e:
-        raise DatasetError(path, f"not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        raise DatasetError(
+            path, f"not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})"
+        ) from None
 
 
 def check_conventions(doc: dict[str, Any], path: Path) -> dict[str, Any]:
@@ -288,13 +302,16 @@ def check_conventions(doc: dict[str, Any], path: Path) -> dict[str, Any]:
     conv = doc.get("conventions")
     if conv is None:
         raise DatasetError(
-            path, "missing key 'conventions' (the block every file of the format carries, docs/CONVENTIONS.md)"
+            path,
+            "missing key 'conventions' (the block every file of the format carries, docs/CONVENTIONS.md)",
         )
     if not isinstance(conv, dict):
         raise DatasetError(path, f"'conventions' must be dict, got {type(conv).__name__}")
     for key, value in cv.CONVENTIONS.items():
         if conv.get(key) != value:
-            raise DatasetError(path, f"conventions[{key!r}] is {conv.get(key)!r}, this reader expects {value!r}")
+            raise DatasetError(
+                path, f"conventions[{key!r}] is {conv.get(key)!r}, this reader expects {value!r}"
+            )
     return conv
 
 
@@ -356,7 +373,9 @@ def cameras_json(views: list[View], extra: dict[str, Any] | None = None) -> dict
     return doc
 
 
-def write_cameras(path: str | os.PathLike[str], views: list[View], extra: dict[str, Any] | None = None) -> None:
+def write_cameras(
+    path: str | os.PathLike[str], views: list[View], extra: dict[str, Any] | None = None
+) -> None:
     """Write ``cameras.json`` (atomically)."""
     atomic_write_json(path, cameras_json(views, extra))
 
@@ -368,7 +387,8 @@ def parse_cameras(doc: Any, path: Path) -> list[View]:
     version = _require(doc, "format_version", int, path)
     if version not in SUPPORTED_FORMAT_VERSIONS:
         raise DatasetError(
-            path, f"format_version {version} is not supported (this reader knows {SUPPORTED_FORMAT_VERSIONS})"
+            path,
+            f"format_version {version} is not supported (this reader knows {SUPPORTED_FORMAT_VERSIONS})",
         )
     check_conventions(doc, path)
     raw = _require(doc, "views", list, path)
@@ -383,27 +403,35 @@ def parse_cameras(doc: Any, path: Path) -> list[View]:
         except (TypeError, ValueError) as e:
             if isinstance(e, DatasetError):
                 raise
-            raise DatasetError(path, f"views[{i}]: K and c2w must be numeric matrices ({e})") from None
+            raise DatasetError(
+                path, f"views[{i}]: K and c2w must be numeric matrices ({e})"
+            ) from None
         width = _require(v, "width", int, path, where)
         height = _require(v, "height", int, path, where)
         if width <= 0 or height <= 0:
             raise DatasetError(path, f"views[{i}]: width and height must be positive")
         near, far = (_finite_number(v, key, path, f"views[{i}].") for key in ("near", "far"))
         if near < 0 or far < 0 or (far > 0 and far < near):
-            raise DatasetError(path, f"views[{i}]: near {near} and far {far} must be >= 0 with far >= near")
+            raise DatasetError(
+                path, f"views[{i}]: near {near} and far {far} must be >= 0 with far >= near"
+            )
         files = {}
         for key in ("rgb", "depth", "normal"):
             value = v.get(key)
             if value is not None and not isinstance(value, str):
                 raise DatasetError(path, f"views[{i}].{key} must be a relative path or null")
             if value is not None and (Path(value).is_absolute() or ".." in Path(value).parts):
-                raise DatasetError(path, f"views[{i}].{key} must stay inside the instance: {value!r}")
+                raise DatasetError(
+                    path, f"views[{i}].{key} must stay inside the instance: {value!r}"
+                )
             files[key] = value
         views.append(View(K=K, c2w=c2w, width=width, height=height, near=near, far=far, **files))
     return views
 
 
-def _finite_number(obj: dict[str, Any], key: str, path: Path, where: str, default: float = 0.0) -> float:
+def _finite_number(
+    obj: dict[str, Any], key: str, path: Path, where: str, default: float = 0.0
+) -> float:
     """``obj[key]`` as a finite float (``default`` when absent); anything else names the key."""
     value = obj.get(key, default)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
@@ -455,7 +483,9 @@ def write_points(path: str | os.PathLike[str], p: Points) -> None:
     pts = np.asarray(p.points, dtype=np.float32)
     occ = np.asarray(p.occupancies, dtype=bool)
     if pts.ndim != 2 or pts.shape[1] != 3 or occ.shape != (pts.shape[0],):
-        raise ValueError(f"points must be (N, 3) with occupancies (N,), got {pts.shape}, {occ.shape}")
+        raise ValueError(
+            f"points must be (N, 3) with occupancies (N,), got {pts.shape}, {occ.shape}"
+        )
     atomic_write_bytes(
         path,
         _npz_bytes(
@@ -502,7 +532,9 @@ def _loc_scale(path: Path, z: dict[str, np.ndarray]) -> tuple[np.ndarray, float]
     if loc.shape != (3,) or not np.all(np.isfinite(loc)):
         raise DatasetError(path, f"loc must be 3 finite numbers, got shape {loc.shape}")
     if scale.size != 1 or not np.isfinite(scale).all() or float(scale.reshape(())) <= 0:
-        raise DatasetError(path, f"scale must be one finite positive number, got {scale.tolist()!r}")
+        raise DatasetError(
+            path, f"scale must be one finite positive number, got {scale.tolist()!r}"
+        )
     return loc.astype(np.float32), float(scale.reshape(()))
 
 
@@ -526,7 +558,10 @@ def write_pointcloud(path: str | os.PathLike[str], pc: PointCloud) -> None:
     atomic_write_bytes(
         path,
         _npz_bytes(
-            points=pts, normals=nrm, loc=np.asarray(pc.loc, dtype=np.float32), scale=np.float32(pc.scale)
+            points=pts,
+            normals=nrm,
+            loc=np.asarray(pc.loc, dtype=np.float32),
+            scale=np.float32(pc.scale),
         ),
     )
 
@@ -579,7 +614,10 @@ def read_frame(root: str | os.PathLike[str]) -> tuple[np.ndarray, float]:
         )
     (first, loc, scale), *others = found
     for other, loc2, scale2 in others:
-        if not (np.allclose(loc, loc2, rtol=1e-6, atol=1e-6 * scale) and abs(scale - scale2) <= 1e-6 * scale):
+        if not (
+            np.allclose(loc, loc2, rtol=1e-6, atol=1e-6 * scale)
+            and abs(scale - scale2) <= 1e-6 * scale
+        ):
             raise DatasetError(
                 other,
                 f"loc {loc2.tolist()} / scale {scale2:.9g} disagree with {first.name}'s "
@@ -612,7 +650,9 @@ def read_rgba(path: str | os.PathLike[str]) -> np.ndarray:
         raise DatasetError(path, f"not a readable image ({e})") from None
 
 
-def composite(rgba: np.ndarray, background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
+def composite(
+    rgba: np.ndarray, background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+) -> np.ndarray:
     """(H, W, 4) uint8 straight-alpha sRGB -> (H, W, 3) float32 in [0, 1] over ``background``.
 
     Blends in sRGB space, as SRN/pixelNeRF loaders do with their white backgrounds.
@@ -622,7 +662,9 @@ def composite(rgba: np.ndarray, background: tuple[float, float, float] = (1.0, 1
     return rgb * a + np.asarray(background, np.float32) * (1.0 - a)
 
 
-def write_exr(path: str | os.PathLike[str], channels: dict[str, np.ndarray], compression: str = "zip") -> None:
+def write_exr(
+    path: str | os.PathLike[str], channels: dict[str, np.ndarray], compression: str = "zip"
+) -> None:
     """Write float32 channels (each (H, W)) to a single-part scanline EXR, ZIP-compressed by
     default, atomically (numpy encoder :func:`datagen.encode.exr_bytes`: Blender's Python writes
     it too)."""
@@ -651,7 +693,9 @@ def read_exr(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
 
     try:
         with OpenEXR.File(str(path), separate_channels=True) as f:
-            return {k: np.asarray(c.pixels, dtype=np.float32) for k, c in f.parts[0].channels.items()}
+            return {
+                k: np.asarray(c.pixels, dtype=np.float32) for k, c in f.parts[0].channels.items()
+            }
     except Exception as e:
         raise DatasetError(path, f"not a readable OpenEXR file ({e})") from None
 
@@ -885,7 +929,9 @@ class Dataset:
             raise DatasetError(self.manifest_path, f"no instance {instance_id!r}")
         root = resolve_inside(self.root, instance_id, self.manifest_path, "instance folder")
         if rec["status"] == "complete" and not root.is_dir():
-            raise DatasetError(root, "instance directory is missing (the manifest says it is complete)")
+            raise DatasetError(
+                root, "instance directory is missing (the manifest says it is complete)"
+            )
         return Instance(root, instance_id, rec)
 
     def instances(self, split: str | None = None) -> list[Instance]:
@@ -901,10 +947,14 @@ def write_splits(root: str | os.PathLike[str], splits: dict[str, list[str]]) -> 
     for name, ids in splits.items():
         if name not in SPLITS:
             raise ValueError(f"unknown split {name!r}")
-        atomic_write_bytes(Path(root) / "splits" / f"{name}.lst", "".join(f"{i}\n" for i in ids).encode())
+        atomic_write_bytes(
+            Path(root) / "splits" / f"{name}.lst", "".join(f"{i}\n" for i in ids).encode()
+        )
 
 
-def assign_splits(instance_ids: list[str], seed: int, fractions: tuple[float, float, float] = (0.7, 0.1, 0.2)) -> dict[str, list[str]]:
+def assign_splits(
+    instance_ids: list[str], seed: int, fractions: tuple[float, float, float] = (0.7, 0.1, 0.2)
+) -> dict[str, list[str]]:
     """Deterministic per-class split of instance ids (each class split with the given fractions;
     every non-empty split gets at least one instance when a class has three or more)."""
     rng = np.random.default_rng(seed)

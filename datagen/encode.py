@@ -30,7 +30,12 @@ _PNG_COLOUR_TYPES = {1: 0, 2: 4, 3: 2, 4: 6}
 
 
 def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    return (
+        struct.pack(">I", len(data))
+        + kind
+        + data
+        + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    )
 
 
 def _paeth_filtered(rows: np.ndarray, bpp: int) -> np.ndarray:
@@ -60,7 +65,9 @@ def png_bytes(image: np.ndarray, compress_level: int = 6) -> bytes:
     if a.ndim == 2:
         a = a[..., None]
     if a.ndim != 3 or a.shape[0] < 1 or a.shape[1] < 1 or a.shape[2] not in _PNG_COLOUR_TYPES:
-        raise ValueError(f"PNG needs an (H, W) or (H, W, 1|2|3|4) image, got shape {np.shape(image)}")
+        raise ValueError(
+            f"PNG needs an (H, W) or (H, W, 1|2|3|4) image, got shape {np.shape(image)}"
+        )
     if a.dtype == np.uint16:
         if a.shape[2] != 1:
             raise ValueError("16-bit PNG is written for grey images only")
@@ -136,23 +143,31 @@ def exr_bytes(channels: dict[str, np.ndarray], compression: str = "zip", level: 
     arrays = [np.ascontiguousarray(channels[n], dtype="<f4") for n in names]
     shape = arrays[0].shape
     if len(shape) != 2 or shape[0] < 1 or shape[1] < 1 or any(a.shape != shape for a in arrays):
-        raise ValueError(f"every EXR channel must be one (H, W) array, got {[a.shape for a in arrays]}")
+        raise ValueError(
+            f"every EXR channel must be one (H, W) array, got {[a.shape for a in arrays]}"
+        )
     H, W = shape
     code = codes[compression]
-    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _EXR_FLOAT, 0, 1, 1) for n in names) + b"\0"
+    chlist = (
+        b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _EXR_FLOAT, 0, 1, 1) for n in names)
+        + b"\0"
+    )
     box = struct.pack("<iiii", 0, 0, W - 1, H - 1)
-    header = b"".join(
-        [
-            _exr_attr("channels", "chlist", chlist),
-            _exr_attr("compression", "compression", bytes([code])),
-            _exr_attr("dataWindow", "box2i", box),
-            _exr_attr("displayWindow", "box2i", box),
-            _exr_attr("lineOrder", "lineOrder", b"\0"),  # INCREASING_Y
-            _exr_attr("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
-            _exr_attr("screenWindowCenter", "v2f", struct.pack("<ff", 0.0, 0.0)),
-            _exr_attr("screenWindowWidth", "float", struct.pack("<f", 1.0)),
-        ]
-    ) + b"\0"
+    header = (
+        b"".join(
+            [
+                _exr_attr("channels", "chlist", chlist),
+                _exr_attr("compression", "compression", bytes([code])),
+                _exr_attr("dataWindow", "box2i", box),
+                _exr_attr("displayWindow", "box2i", box),
+                _exr_attr("lineOrder", "lineOrder", b"\0"),  # INCREASING_Y
+                _exr_attr("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
+                _exr_attr("screenWindowCenter", "v2f", struct.pack("<ff", 0.0, 0.0)),
+                _exr_attr("screenWindowWidth", "float", struct.pack("<f", 1.0)),
+            ]
+        )
+        + b"\0"
+    )
     # Per scanline, each channel's W pixels in turn (channel order = sorted names).
     lines = np.stack(arrays, axis=1).reshape(H, -1).view(np.uint8)
     step = _EXR_LINES[code]
@@ -165,7 +180,9 @@ def exr_bytes(channels: dict[str, np.ndarray], compression: str = "zip", level: 
             data = packed if len(packed) < len(raw) else raw
         chunks.append(struct.pack("<ii", y, len(data)) + data)
     prefix = struct.pack("<ii", EXR_MAGIC, 2) + header  # version 2, single-part scanline
-    offsets = np.cumsum([0] + [len(c) for c in chunks[:-1]], dtype=np.uint64) + np.uint64(len(prefix) + 8 * len(chunks))
+    offsets = np.cumsum([0] + [len(c) for c in chunks[:-1]], dtype=np.uint64) + np.uint64(
+        len(prefix) + 8 * len(chunks)
+    )
     return prefix + offsets.astype("<u8").tobytes() + b"".join(chunks)
 
 

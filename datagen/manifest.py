@@ -127,8 +127,13 @@ def record_from_directory(inst_dir: Path, seed: int) -> dict[str, Any]:
     """
     ds = _dataset()
     views = ds.read_cameras(inst_dir / ds.CAMERAS)
-    return {"seed": int(seed), "status": "complete", "views": len(views),
-            "sha256": directory_sha256(inst_dir), "recovered": True}
+    return {
+        "seed": int(seed),
+        "status": "complete",
+        "views": len(views),
+        "sha256": directory_sha256(inst_dir),
+        "recovered": True,
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -145,7 +150,10 @@ class ManifestStore:
     """
 
     def __init__(
-        self, root: Path, base: dict[str, Any], check: Callable[[dict[str, Any]], None] | None = None
+        self,
+        root: Path,
+        base: dict[str, Any],
+        check: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         self.root = root
         self.path = root / _dataset().MANIFEST
@@ -249,8 +257,10 @@ def check_compatible(doc: dict[str, Any], manifest_path: Path, job: JobSpec) -> 
 
 def is_dataset_leftover(p: Path) -> bool:
     """A temporary or lock file a run leaves in the dataset folder (not the user's)."""
-    return p.name.startswith(_dataset().TMP_PREFIX) or p.name in (MANIFEST_LOCK, RUN_LOCK) or (
-        p.name.startswith(SHARD_LOCK_PREFIX) and p.name.endswith(".lock")
+    return (
+        p.name.startswith(_dataset().TMP_PREFIX)
+        or p.name in (MANIFEST_LOCK, RUN_LOCK)
+        or (p.name.startswith(SHARD_LOCK_PREFIX) and p.name.endswith(".lock"))
     )
 
 
@@ -285,7 +295,9 @@ def open_existing(out: Path, job: JobSpec) -> tuple[dict[str, Any] | None, list[
 # Leftovers of killed runs in the dataset folder
 
 
-def cleanup_temporaries(root: Path, instances: list[PlannedInstance], everything: bool) -> list[Path]:
+def cleanup_temporaries(
+    root: Path, instances: list[PlannedInstance], everything: bool
+) -> list[Path]:
     """Delete leftovers of killed runs.
 
     ``everything`` (an unsharded run, which holds the dataset exclusively) removes every ``.tmp-*``

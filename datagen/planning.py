@@ -55,7 +55,9 @@ def instance_seed(root_seed: int, class_name: str, index: int) -> int:
     """
     if root_seed < 0 or index < 0:
         raise ValueError("seeds and indices must be non-negative")
-    ss = np.random.SeedSequence(entropy=int(root_seed), spawn_key=(_class_key(class_name), int(index)))
+    ss = np.random.SeedSequence(
+        entropy=int(root_seed), spawn_key=(_class_key(class_name), int(index))
+    )
     return int(ss.generate_state(1, np.uint32)[0]) & SEED_MASK
 
 

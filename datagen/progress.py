@@ -77,7 +77,9 @@ def progress_line(done: float, total: float | None, message: object = "") -> str
 
     ``total`` None (or not finite) is written ``?``; ``done`` must be finite.
     """
-    unknown = total is None or (not isinstance(total, numbers.Integral) and not math.isfinite(float(total)))
+    unknown = total is None or (
+        not isinstance(total, numbers.Integral) and not math.isfinite(float(total))
+    )
     t = "?" if unknown else _format_number(total)
     return f"{PROGRESS_TAG} {_format_number(done)} {t} {_one_line(message)}".rstrip()
 
@@ -88,7 +90,9 @@ def error_line(message: object) -> str:
 
 
 _NUMBER = r"[-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?"
-_NS_RE = re.compile(rf"{PROGRESS_TAG}\s+(?P<done>{_NUMBER})\s+(?P<total>\?|{_NUMBER})(?:\s+(?P<msg>.*))?$")
+_NS_RE = re.compile(
+    rf"{PROGRESS_TAG}\s+(?P<done>{_NUMBER})\s+(?P<total>\?|{_NUMBER})(?:\s+(?P<msg>.*))?$"
+)
 # tqdm's default bar: "[desc: ]NN%|bar| n/total [elapsed<remaining, rate]". n and total may carry
 # unit-scale suffixes (k, M, G) with unit_scale=True.
 _TQDM_RE = re.compile(
@@ -124,7 +128,9 @@ def parse_progress(line: str) -> Progress | None:
         m = _NS_RE.match(line[tag.start() :].strip()) if tag["tag"] == PROGRESS_TAG else None
         if m:
             total = None if m["total"] == "?" else float(m["total"])
-            return Progress(float(m["done"]), total if total and total > 0 else None, (m["msg"] or "").strip())
+            return Progress(
+                float(m["done"]), total if total and total > 0 else None, (m["msg"] or "").strip()
+            )
         return None
     m = _TQDM_RE.search(line)
     if m:

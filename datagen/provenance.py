@@ -20,7 +20,16 @@ def versions(extra_modules: tuple[str, ...] = ()) -> dict[str, Any]:
         "python": sys.version.split()[0],
         "platform": platform.platform(),
     }
-    for name in ("numpy", "torch", "trimesh", "manifold3d", "igl", "scipy", "skimage", *extra_modules):
+    for name in (
+        "numpy",
+        "torch",
+        "trimesh",
+        "manifold3d",
+        "igl",
+        "scipy",
+        "skimage",
+        *extra_modules,
+    ):
         mod = sys.modules.get(name)
         if mod is None and name in extra_modules:
             import importlib

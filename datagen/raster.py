@@ -57,8 +57,11 @@ def rasterize(
     face_buf = np.full(height * width, -1, dtype=np.int64)
     bary_buf = np.zeros((height * width, 3))
     if F == 0:
-        return Raster(face_buf.reshape(height, width), bary_buf.reshape(height, width, 3),
-                      np.zeros((height, width)))
+        return Raster(
+            face_buf.reshape(height, width),
+            bary_buf.reshape(height, width, 3),
+            np.zeros((height, width)),
+        )
     x, y = tri_xy[..., 0], tri_xy[..., 1]
     area = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
     # Pixel index range whose centres can fall inside the bounding box.
@@ -119,9 +122,14 @@ def rasterize(
         zbuf[p] = depth[sel]
         face_buf[p] = f[sel]
         bary_buf[p] = bary[sel]
-    depth_img = np.where(face_buf >= 0, zbuf, 0.0) if tri_z is not None else np.zeros(height * width)
-    return Raster(face_buf.reshape(height, width), bary_buf.reshape(height, width, 3),
-                  depth_img.reshape(height, width))
+    depth_img = (
+        np.where(face_buf >= 0, zbuf, 0.0) if tri_z is not None else np.zeros(height * width)
+    )
+    return Raster(
+        face_buf.reshape(height, width),
+        bary_buf.reshape(height, width, 3),
+        depth_img.reshape(height, width),
+    )
 
 
 def rasterize_mesh(

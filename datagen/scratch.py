@@ -61,8 +61,9 @@ def owner_pid(name: str, prefix: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def sweep_dead_owned_dirs(base: str | os.PathLike[str], prefix: str,
-                          pids: set[int] | None = None) -> list[Path]:
+def sweep_dead_owned_dirs(
+    base: str | os.PathLike[str], prefix: str, pids: set[int] | None = None
+) -> list[Path]:
     """Remove the folders ``base/<prefix><pid>-*`` of this user whose process is gone.
 
     Only names :func:`make_owned_dir` makes, only real folders (no links) owned by this user,
@@ -95,5 +96,7 @@ def sweep_stale_scratch() -> list[Path]:
     """Remove what killed renders left outside their datasets: render scratch folders of dead
     workers and worker temporary roots (with Blender's ``blender_*`` inside) of dead
     coordinators. Run at the start of every render run."""
-    return [*sweep_dead_owned_dirs(scratch_base(), RENDER_SCRATCH_PREFIX),
-            *sweep_dead_owned_dirs(tempfile.gettempdir(), WORKER_TMP_PREFIX)]
+    return [
+        *sweep_dead_owned_dirs(scratch_base(), RENDER_SCRATCH_PREFIX),
+        *sweep_dead_owned_dirs(tempfile.gettempdir(), WORKER_TMP_PREFIX),
+    ]

@@ -46,7 +46,9 @@ def instance_sha256(root: str | os.PathLike[str]) -> dict[str, str]:
     return directory_sha256(Path(root))
 
 
-def view_files(i: int, *, rgb: bool = True, depth: bool = True, normal: bool = True) -> dict[str, str | None]:
+def view_files(
+    i: int, *, rgb: bool = True, depth: bool = True, normal: bool = True
+) -> dict[str, str | None]:
     """The relative file names of view ``i`` (``rgb/000007.png``, ...; None for those left out)."""
     name = f"{int(i):06d}"
     return {
@@ -105,18 +107,31 @@ class InstanceWriter:
         loc32 = np.asarray(loc, dtype=np.float32).reshape(3)
         frame = (loc32, float(np.float32(scale)))
         if not (np.all(np.isfinite(loc32)) and np.isfinite(frame[1]) and frame[1] > 0):
-            raise ValueError(f"{name}: loc must be 3 finite numbers and scale one positive, got {loc}, {scale}")
+            raise ValueError(
+                f"{name}: loc must be 3 finite numbers and scale one positive, got {loc}, {scale}"
+            )
         for other, (loc2, scale2) in self.frames.items():
             if other != name and (not np.array_equal(loc2, loc32) or scale2 != frame[1]):
-                raise ValueError(f"{name}: loc/scale {loc32.tolist()}, {frame[1]} differ from {other}'s {loc2.tolist()}, {scale2}")
+                raise ValueError(
+                    f"{name}: loc/scale {loc32.tolist()}, {frame[1]} differ from {other}'s {loc2.tolist()}, {scale2}"
+                )
         self.frames[name] = frame
 
     # -- views --------------------------------------------------------------------------------
 
     @staticmethod
     def view(
-        i: int, K: np.ndarray, c2w: np.ndarray, width: int, height: int, near: float = 0.0, far: float = 0.0,
-        *, rgb: bool = True, depth: bool = True, normal: bool = True,
+        i: int,
+        K: np.ndarray,
+        c2w: np.ndarray,
+        width: int,
+        height: int,
+        near: float = 0.0,
+        far: float = 0.0,
+        *,
+        rgb: bool = True,
+        depth: bool = True,
+        normal: bool = True,
     ) -> ds.View:
         """A :class:`datagen.dataset.View` for view ``i`` with the standard file names."""
         return ds.View(K=np.asarray(K, dtype=np.float64), c2w=np.asarray(c2w, dtype=np.float64), width=int(width),
@@ -124,7 +139,11 @@ class InstanceWriter:
                        **view_files(i, rgb=rgb, depth=depth, normal=normal))  # fmt: skip
 
     def write_view(
-        self, view: ds.View, *, rgba: np.ndarray | None = None, depth: np.ndarray | None = None,
+        self,
+        view: ds.View,
+        *,
+        rgba: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
         normal: np.ndarray | None = None,
     ) -> ds.View:
         """Add ``view`` and write the images it names: ``rgba`` (H, W, 4) uint8 straight-alpha
@@ -132,21 +151,33 @@ class InstanceWriter:
         names but that is not given must be there already (an RGB image Blender rendered into
         ``self.path(view.rgb)``); it is checked: an RGBA 8-bit PNG of the view's size."""
         shape = (view.height, view.width)
-        for key, array, dims in (("rgb", rgba, (4,)), ("depth", depth, ()), ("normal", normal, (3,))):
+        for key, array, dims in (
+            ("rgb", rgba, (4,)),
+            ("depth", depth, ()),
+            ("normal", normal, (3,)),
+        ):
             rel = getattr(view, key)
             if array is not None and rel is None:
-                raise ValueError(f"view {len(self.views)}: a {key} image was given but the view names no {key} file")
+                raise ValueError(
+                    f"view {len(self.views)}: a {key} image was given but the view names no {key} file"
+                )
             if rel is None:
                 continue
             path = self.path(rel)
             if array is not None:
                 if np.shape(array) != shape + dims:
-                    raise ValueError(f"{path}: {key} image is {np.shape(array)}, the view is {shape + dims}")
-                {"rgb": ds.write_rgba, "depth": ds.write_depth, "normal": ds.write_normal}[key](path, array)
+                    raise ValueError(
+                        f"{path}: {key} image is {np.shape(array)}, the view is {shape + dims}"
+                    )
+                {"rgb": ds.write_rgba, "depth": ds.write_depth, "normal": ds.write_normal}[key](
+                    path, array
+                )
             elif key == "rgb":
                 self._check_rgb_file(path, view)
             elif not path.is_file():
-                raise ValueError(f"{path}: the view names this file, but it was neither given nor written")
+                raise ValueError(
+                    f"{path}: the view names this file, but it was neither given nor written"
+                )
         self.views.append(view)
         return view
 
@@ -156,7 +187,9 @@ class InstanceWriter:
             with open(path, "rb") as f:
                 w, h, depth, colour = png_header(f.read(32))
         except FileNotFoundError:
-            raise ValueError(f"{path}: the view names this image, but it was neither given nor written") from None
+            raise ValueError(
+                f"{path}: the view names this image, but it was neither given nor written"
+            ) from None
         except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
         if (w, h, depth, colour) != (view.width, view.height, 8, 6):
@@ -176,7 +209,9 @@ class InstanceWriter:
         if not self.frames:
             missing.append(f"{ds.POINTCLOUD} or {ds.POINTS}")
         if missing:
-            raise ValueError(f"{self.root}: the instance is incomplete, it lacks {', '.join(missing)}")
+            raise ValueError(
+                f"{self.root}: the instance is incomplete, it lacks {', '.join(missing)}"
+            )
         ds.write_cameras(self.path(ds.CAMERAS), self.views, extra=cameras_extra)
         self.written.add(ds.CAMERAS)
         self.record = {

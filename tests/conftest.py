@@ -59,6 +59,8 @@ def pytest_sessionfinish(session, exitstatus) -> None:
 
 def pytest_terminal_summary(terminalreporter) -> None:
     if _unexpected:
-        terminalreporter.section("skips that are not allowed (tests/conftest.py ALLOWED_SKIPS)", red=True)
+        terminalreporter.section(
+            "skips that are not allowed (tests/conftest.py ALLOWED_SKIPS)", red=True
+        )
         for line in _unexpected:
             terminalreporter.line(line)

@@ -33,9 +33,13 @@ class ONetModelConfig:
 
     dim: int = bounded(3, ge=1)  # coordinates per point
     c_dim: int = bounded(512, ge=1)  # global latent size
-    encoder_hidden: int = bounded(512, ge=1)  # ResnetPointnet hidden_dim (its fc_pos outputs 2x this)
+    encoder_hidden: int = bounded(
+        512, ge=1
+    )  # ResnetPointnet hidden_dim (its fc_pos outputs 2x this)
     decoder_hidden: int = bounded(256, ge=1)  # DecoderCBatchNorm hidden_size
-    n_blocks: int = bounded(5, ge=1)  # residual blocks in encoder and in decoder (5 in the authors' code)
+    n_blocks: int = bounded(
+        5, ge=1
+    )  # residual blocks in encoder and in decoder (5 in the authors' code)
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -49,7 +53,9 @@ class ONetDataConfig:
     # The ONet paper fed 300 points; ConvONet's comparison (and issue 4) use 3,000 noisy points for
     # every method, so the baseline sees the same input as the methods measured against it.
     n_inputs: int = bounded(3000, ge=1)  # input surface points per shape ("pointcloud_n")
-    input_noise: float = bounded(0.005, ge=0)  # std of Gaussian noise on input points, object-frame units
+    input_noise: float = bounded(
+        0.005, ge=0
+    )  # std of Gaussian noise on input points, object-frame units
 
     def __post_init__(self) -> None:
         check_config(self)

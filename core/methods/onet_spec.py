@@ -69,9 +69,15 @@ class ONetSpec(MethodSpec):
     def build_datasets(
         self, dataset: Dataset, config: ONetConfig, train: Any
     ) -> dict[str, OccupancyDataset]:
-        common = {"n_inputs": config.data.n_inputs, "input_noise": config.data.input_noise, "seed": train.seed}
+        common = {
+            "n_inputs": config.data.n_inputs,
+            "input_noise": config.data.input_noise,
+            "seed": train.seed,
+        }
         train_set = OccupancyDataset(dataset, "train", n_points=config.data.n_points, **common)
-        if not dataset.has_split("val"):  # no val list: train without validation (train.lst is required)
+        if not dataset.has_split(
+            "val"
+        ):  # no val list: train without validation (train.lst is required)
             return {"train": train_set}
         val_ids = dataset.split("val")
         if train.val_instances is not None:
@@ -98,7 +104,9 @@ class ONetSpec(MethodSpec):
         from core.extract import grid_memory_problem, grid_points_per_axis
 
         ex = config.extraction
-        n = grid_points_per_axis(options.extraction, ex.resolution0, ex.upsampling_steps, options.resolution)
+        n = grid_points_per_axis(
+            options.extraction, ex.resolution0, ex.upsampling_steps, options.resolution
+        )
         problem = grid_memory_problem(n)
         if problem:
             raise RegistryError(f"onet {options.extraction} extraction: {problem}")

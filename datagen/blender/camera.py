@@ -15,7 +15,9 @@ def read_blender_camera(cam_obj: Any, scene: Any) -> cv.BlenderCamera:
     """The intrinsics-relevant settings of camera object ``cam_obj`` rendered by ``scene``."""
     data, r = cam_obj.data, scene.render
     if data.type != "PERSP":
-        raise ValueError(f"camera {cam_obj.name!r} is {data.type}; only perspective cameras have a K")
+        raise ValueError(
+            f"camera {cam_obj.name!r} is {data.type}; only perspective cameras have a K"
+        )
     return cv.BlenderCamera(
         lens=data.lens,
         sensor_width=data.sensor_width,

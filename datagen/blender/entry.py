@@ -57,10 +57,16 @@ def main(argv: list[str] | None = None) -> int:
     if args[:1] == ["--worker"]:
         return _datagen_module("blender.worker").main(args[1:])
     if not args:
-        print(f"usage: {PROG} {{render,export,preview}} ...  (arguments go after '--')", file=sys.stderr)
+        print(
+            f"usage: {PROG} {{render,export,preview}} ...  (arguments go after '--')",
+            file=sys.stderr,
+        )
         progress = _datagen_module("progress")
         if progress.protocol_requested():  # the Blender add-on's job shows this
-            print(progress.error_line("no datagen command: its arguments go after '--'"), file=sys.stderr)
+            print(
+                progress.error_line("no datagen command: its arguments go after '--'"),
+                file=sys.stderr,
+            )
         return 2
     return _datagen_module("cli").main(args, in_process=True, prog=PROG)
 

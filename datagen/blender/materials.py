@@ -103,7 +103,9 @@ def material_from_params(
         A = M[:3, :3]
         s = float(np.cbrt(np.linalg.det(A)))
         if s <= 0 or np.abs(A.T @ A - s * s * np.eye(3)).max() > 1e-6 * s * s:
-            raise ValueError("texture_space must be a similarity (uniform scale, rotation, translation)")
+            raise ValueError(
+                "texture_space must be a similarity (uniform scale, rotation, translation)"
+            )
         mapping = nt.nodes.new("ShaderNodeMapping")
         mapping.vector_type = "POINT"
         mapping.inputs["Scale"].default_value = (s, s, s)

@@ -201,7 +201,9 @@ def view_near_far(bounds: np.ndarray, c2w: np.ndarray, scale: float) -> tuple[fl
     """Planar depth range (near, far) of the world-frame bounding box ``bounds`` (2, 3) in the
     camera ``c2w``; near is clamped to 1e-3 * scale when the camera is inside the box."""
     lo, hi = bounds
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
     z = cv.world_to_camera(corners, c2w)[:, 2]
     near = max(float(z.min()), 1e-3 * scale)
     far = max(float(z.max()), near + 1e-3 * scale)
@@ -212,7 +214,9 @@ def view_near_far(bounds: np.ndarray, c2w: np.ndarray, scale: float) -> tuple[fl
 # Supervision (points.npz, pointcloud.npz)
 
 
-def make_supervision(mesh: Any, settings: RenderSettings, seed: int, loc: np.ndarray, scale: float) -> tuple[ds.Points, ds.PointCloud]:
+def make_supervision(
+    mesh: Any, settings: RenderSettings, seed: int, loc: np.ndarray, scale: float
+) -> tuple[ds.Points, ds.PointCloud]:
     """``points.npz`` / ``pointcloud.npz`` contents for the canonical ``mesh`` via
     :func:`datagen.supervision.make_supervision`, with ``loc``/``scale`` (world = canonical *
     scale + loc) of the frame the instance was rendered in."""
@@ -295,8 +299,13 @@ def room_face_parts(mesh: Any, records: list[dict[str, Any]], tol: float = 1e-6)
     return labels
 
 
-def build_shape(class_name: str, seed: int, mesh: Any = None, params: dict[str, Any] | None = None,
-                records: list[dict[str, Any]] | None = None) -> Shape:
+def build_shape(
+    class_name: str,
+    seed: int,
+    mesh: Any = None,
+    params: dict[str, Any] | None = None,
+    records: list[dict[str, Any]] | None = None,
+) -> Shape:
     """Generate (or wrap the given) shape and work out its frames and material parts.
 
     ``mesh``, when given, is in the frame it is rendered in: canonical for objects, metres for
@@ -319,22 +328,43 @@ def build_shape(class_name: str, seed: int, mesh: Any = None, params: dict[str, 
             params, mesh = generate(class_name, seed)
     params = dict(params) if params is not None else {"class": class_name, "seed": int(seed)}
     params.setdefault("class", class_name)
-    world = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), process=False)
+    world = trimesh.Trimesh(
+        np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), process=False
+    )
     if not is_room:
         params.setdefault("material", dict(DEFAULT_MATERIAL))
-        return Shape(world, world, np.zeros(3), 1.0, params, False, [Part("object", params["material"])])
+        return Shape(
+            world, world, np.zeros(3), 1.0, params, False, [Part("object", params["material"])]
+        )
 
     loc, scale = cv.canonical_frame(world.vertices)
-    canonical = trimesh.Trimesh(cv.world_to_canonical(world.vertices, loc, scale), world.faces.copy(), process=False)
+    canonical = trimesh.Trimesh(
+        cv.world_to_canonical(world.vertices, loc, scale), world.faces.copy(), process=False
+    )
     room_space = cv.world_to_canonical_matrix(loc, scale)
     if "floor_material" not in params:  # a plain metric mesh rendered as a room: one material
         params.setdefault("material", dict(DEFAULT_MATERIAL))
-        return Shape(world, canonical, loc, scale, params, True, [Part("room", params["material"], room_space)])
-    parts = [Part("floor", params["floor_material"], room_space), Part("wall", params["wall_material"], room_space)]
+        return Shape(
+            world,
+            canonical,
+            loc,
+            scale,
+            params,
+            True,
+            [Part("room", params["material"], room_space)],
+        )
+    parts = [
+        Part("floor", params["floor_material"], room_space),
+        Part("wall", params["wall_material"], room_space),
+    ]
     for k, rec in enumerate(records or []):
         # Furniture is textured in its own canonical frame, as when it is rendered alone.
-        canonical_from_world = np.linalg.inv(np.asarray(rec["world_from_canonical"], dtype=np.float64))
-        parts.append(Part(f"object_{k}_{rec['class']}", rec["instance"]["material"], canonical_from_world))
+        canonical_from_world = np.linalg.inv(
+            np.asarray(rec["world_from_canonical"], dtype=np.float64)
+        )
+        parts.append(
+            Part(f"object_{k}_{rec['class']}", rec["instance"]["material"], canonical_from_world)
+        )
     face_part = room_face_parts(world, records or [])
     return Shape(world, canonical, loc, scale, params, True, parts, face_part)
 
@@ -355,7 +385,9 @@ class Renderer:
 
     SCENE_NAME = "ns_render"
 
-    def __init__(self, *, reset: bool = True, threads: int | None = None, exact_gt: bool = True) -> None:
+    def __init__(
+        self, *, reset: bool = True, threads: int | None = None, exact_gt: bool = True
+    ) -> None:
         if reset:
             sc.reset_blender()
         self.threads = threads
@@ -402,15 +434,32 @@ class Renderer:
         textures = {}
         for part in shape.parts:
             textures[part.name] = resolve_texture(part.material, settings.texture)
-            self._materials.append(material_from_params(
-                part.material, f"ns_{part.name}", texture=settings.texture, texture_space=part.texture_space))
-        obj = sc.add_mesh_object("ns_shape", shape.world_mesh.vertices, shape.world_mesh.faces, self.collection,
-                                 material_index=shape.face_part)
+            self._materials.append(
+                material_from_params(
+                    part.material,
+                    f"ns_{part.name}",
+                    texture=settings.texture,
+                    texture_space=part.texture_space,
+                )
+            )
+        obj = sc.add_mesh_object(
+            "ns_shape",
+            shape.world_mesh.vertices,
+            shape.world_mesh.faces,
+            self.collection,
+            material_index=shape.face_part,
+        )
         for mat in self._materials:
             obj.data.materials.append(mat)
         self._objects.append(obj)
-        lighting = sc.sample_lighting(_rng(seed, STREAM_LIGHTS)) if settings.randomize_lights else sc.default_lighting()
-        self._objects += sc.add_lights(lighting, self.collection, centre=shape.loc, scale=shape.scale)
+        lighting = (
+            sc.sample_lighting(_rng(seed, STREAM_LIGHTS))
+            if settings.randomize_lights
+            else sc.default_lighting()
+        )
+        self._objects += sc.add_lights(
+            lighting, self.collection, centre=shape.loc, scale=shape.scale
+        )
         sc.setup_world(self.scene, lighting, settings.background)
         return {"textures": textures, "lighting": lighting.to_dict()}
 
@@ -434,7 +483,9 @@ class Renderer:
             set_camera_K_c2w(self.camera, self.scene, K, np.eye(4), width, height)
             self._intrinsics = key
 
-    def render_view(self, c2w: np.ndarray, cycles_seed: int = 0) -> tuple[Passes, Passes | None, float]:
+    def render_view(
+        self, c2w: np.ndarray, cycles_seed: int = 0
+    ) -> tuple[Passes, Passes | None, float]:
         """Render the current scene from OpenCV ``c2w`` (world frame). Returns the image pass, the
         ground-truth pass (None when ``exact_gt`` is off) and the seconds spent in render calls."""
         self.camera.matrix_world = Matrix(cv.c2w_to_matrix_world(cv.check_c2w(c2w)).tolist())
@@ -491,8 +542,12 @@ class Renderer:
         K = intrinsics(settings)
         W = H = settings.resolution
         self.set_intrinsics(K, W, H)
-        room_view = {"azimuth": ROOM_AZIMUTH, "min_elevation": ROOM_MIN_ELEVATION} if shape.is_room else {}
-        poses = sample_cameras(settings, _rng(seed, STREAM_CAMERAS), scale=shape.scale, target=shape.loc, **room_view)
+        room_view = (
+            {"azimuth": ROOM_AZIMUTH, "min_elevation": ROOM_MIN_ELEVATION} if shape.is_room else {}
+        )
+        poses = sample_cameras(
+            settings, _rng(seed, STREAM_CAMERAS), scale=shape.scale, target=shape.loc, **room_view
+        )
         cycles_seeds = _rng(seed, STREAM_CYCLES).integers(0, 2**31 - 1, len(poses))
         timings["build"] = time.perf_counter() - t
 
@@ -507,7 +562,9 @@ class Renderer:
             near, far = view_near_far(bounds, c2w, shape.scale)
             writer.write_view(
                 writer.view(i, K, c2w, W, H, near, far),
-                rgba=rgba_to_srgb8(image.rgba), depth=depth, normal=clean_normal(src.normal, depth > 0),
+                rgba=rgba_to_srgb8(image.rgba),
+                depth=depth,
+                normal=clean_normal(src.normal, depth > 0),
             )
             timings["write"] += time.perf_counter() - t
             if progress is not None:
@@ -515,7 +572,9 @@ class Renderer:
 
         t = time.perf_counter()
         sup_seed = int(_rng(seed, STREAM_SUPERVISION).integers(2**31))
-        points, pointcloud = make_supervision(shape.canonical_mesh, settings, sup_seed, shape.loc, shape.scale)
+        points, pointcloud = make_supervision(
+            shape.canonical_mesh, settings, sup_seed, shape.loc, shape.scale
+        )
         timings["supervision"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -537,7 +596,9 @@ class Renderer:
                     "engine": "CYCLES",
                     "device": "CPU",
                     "image_pass": {"samples": settings.samples, "filter_width": IMAGE_FILTER_WIDTH},
-                    "gt_pass": {"samples": GT_SAMPLES, "filter_width": GT_FILTER_WIDTH} if self.exact_gt else None,
+                    "gt_pass": {"samples": GT_SAMPLES, "filter_width": GT_FILTER_WIDTH}
+                    if self.exact_gt
+                    else None,
                     "light_paths": dict(sc.LIGHT_PATHS),
                     "supervision_seed": sup_seed,
                 },
@@ -601,4 +662,6 @@ def render_instance(
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """:meth:`Renderer.render_instance` on the process-wide renderer (see :func:`get_renderer`)."""
-    return get_renderer().render_instance(class_name, seed, settings, out_dir, mesh=mesh, params=params, progress=progress)
+    return get_renderer().render_instance(
+        class_name, seed, settings, out_dir, mesh=mesh, params=params, progress=progress
+    )

@@ -76,7 +76,9 @@ def configure_cycles(scene: Any, settings: RenderSettings, threads: int | None =
         import _cycles  # Blender's own module; tells whether this build has OIDN
 
         if not getattr(_cycles, "with_openimagedenoise", False):
-            raise RuntimeError("settings.denoise is set but this Blender build has no OpenImageDenoise")
+            raise RuntimeError(
+                "settings.denoise is set but this Blender build has no OpenImageDenoise"
+            )
         cy.denoiser = "OPENIMAGEDENOISE"
         cy.denoising_use_gpu = False
     cy.seed = 0
@@ -154,7 +156,11 @@ def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
 
 
 def add_mesh_object(
-    name: str, vertices: np.ndarray, faces: np.ndarray, collection: Any, material_index: np.ndarray | None = None
+    name: str,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    collection: Any,
+    material_index: np.ndarray | None = None,
 ) -> Any:
     """Link a new object with the mesh of ``vertices``/``faces`` at the identity transform (so
     world coordinates are the vertex coordinates), no modifiers. ``material_index`` (F,) assigns
@@ -241,11 +247,24 @@ def sample_lighting(rng: np.random.Generator) -> Lighting:
         # Power chosen so the irradiance at the centre roughly matches a sun of key_strength:
         # E ~ P / (4 pi d^2) for a small emitter; Blender's area lights emit into a hemisphere.
         dist = rng.uniform(2.5, 4.0)
-        key = LightSpec("AREA", _r(key_az), _r(key_el), _r(key_strength * math.pi * dist * dist),
-                        key_color, distance=_r(dist), size=_r(rng.uniform(0.5, 2.0)))
+        key = LightSpec(
+            "AREA",
+            _r(key_az),
+            _r(key_el),
+            _r(key_strength * math.pi * dist * dist),
+            key_color,
+            distance=_r(dist),
+            size=_r(rng.uniform(0.5, 2.0)),
+        )
     else:
-        key = LightSpec("SUN", _r(key_az), _r(key_el), _r(key_strength), key_color,
-                        angle=_r(rng.uniform(0.5, 15.0)))
+        key = LightSpec(
+            "SUN",
+            _r(key_az),
+            _r(key_el),
+            _r(key_strength),
+            key_color,
+            angle=_r(rng.uniform(0.5, 15.0)),
+        )
     fill = LightSpec(
         "SUN",
         _r((key_az + 180.0 + rng.uniform(-50.0, 50.0) + 180.0) % 360.0 - 180.0),
@@ -275,7 +294,12 @@ def _aim_matrix(position: np.ndarray, target: np.ndarray) -> Any:
     return Matrix.Translation(Vector(position.tolist())) @ rot
 
 
-def add_lights(lighting: Lighting, collection: Any, centre: Sequence[float] = (0.0, 0.0, 0.0), scale: float = 1.0) -> list[Any]:
+def add_lights(
+    lighting: Lighting,
+    collection: Any,
+    centre: Sequence[float] = (0.0, 0.0, 0.0),
+    scale: float = 1.0,
+) -> list[Any]:
     """Create the lights of ``lighting`` in ``collection``, aimed at ``centre``; lengths (area
     light distance, size) and area power scale with ``scale`` (the scene's size)."""
     centre = np.asarray(centre, dtype=np.float64)

@@ -188,13 +188,23 @@ def main(argv: list[str] | None = None) -> int:
         render = load_render_fn()
         import bpy  # noqa: F401  (the renderer imports it; the hello reports its version)
     except Exception as e:
-        print(f"datagen worker: cannot load the renderer in {sys.executable}: {type(e).__name__}: {e}",
-              file=sys.stderr, flush=True)
+        print(
+            f"datagen worker: cannot load the renderer in {sys.executable}: {type(e).__name__}: {e}",
+            file=sys.stderr,
+            flush=True,
+        )
         return 1
     from ..provenance import versions
 
-    send(proto, {"type": "hello", "pid": os.getpid(), "blender_version": blender_version(),
-                 "versions": versions()})
+    send(
+        proto,
+        {
+            "type": "hello",
+            "pid": os.getpid(),
+            "blender_version": blender_version(),
+            "versions": versions(),
+        },
+    )
     for line in sys.stdin:
         if not line.strip():
             continue

@@ -65,7 +65,9 @@ def _check_out(out: Path, root: Path, overwrite: bool) -> None:
     folder that is not one of our exports; an export of ours needs ``overwrite``."""
     check_replaceable(out, is_export, "dataset export", inputs=(root,))
     if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise OutputError(out, "holds an earlier export (overwrite=True, or --overwrite, replaces it)")
+        raise OutputError(
+            out, "holds an earlier export (overwrite=True, or --overwrite, replaces it)"
+        )
 
 
 def export(

@@ -79,12 +79,16 @@ def foreground_depth_range(inst: Instance) -> tuple[float, float]:
             return lo, hi
     known = [(v.near, v.far) for v in views if v.far > 0 and v.near > 0]
     if not known:
-        raise ExportError(f"{inst.id}: no depth maps and no near/far in cameras.json; "
-                          "cannot fit the scene into a depth range (pass depth_range=None)")
+        raise ExportError(
+            f"{inst.id}: no depth maps and no near/far in cameras.json; "
+            "cannot fit the scene into a depth range (pass depth_range=None)"
+        )
     return min(n for n, _ in known), max(f for _, f in known)
 
 
-def depth_range_scale(inst: Instance, depth_range: tuple[float, float]) -> tuple[float, tuple[float, float]]:
+def depth_range_scale(
+    inst: Instance, depth_range: tuple[float, float]
+) -> tuple[float, tuple[float, float]]:
     """``(s, (lo, hi))``: the world scale ``s`` (about the origin) that puts every foreground depth
     of ``inst`` inside ``depth_range``, and the instance's unscaled foreground range.
 

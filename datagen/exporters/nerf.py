@@ -200,13 +200,17 @@ def write(
         raise ValueError(f"flavour must be one of {FLAVOURS}, got {flavour!r}")
     if isinstance(depth_range, str):
         if depth_range != "default":
-            raise ValueError(f"depth_range must be (near, far), None or 'default', got {depth_range!r}")
+            raise ValueError(
+                f"depth_range must be (near, far), None or 'default', got {depth_range!r}"
+            )
         depth_range = NERF_SYNTHETIC_DEPTH_RANGE if flavour == "synthetic" else None
     if background is not None:
         background = check_background(background)
     up_axis = cv.up_axis_of(rotation)
     if up_axis is None:
-        raise ValueError("rotation must be an up-axis rotation (datagen.conventions.up_axis_rotation)")
+        raise ValueError(
+            "rotation must be an up-axis rotation (datagen.conventions.up_axis_rotation)"
+        )
     exported = []
     scales: dict[str, float] = {}
     for inst in selected_instances(ds, split):
@@ -266,7 +270,7 @@ def write(
             studio["depth_unit_scale_factor"] = 1.0 / DEPTH_UNITS_PER_METRE
         write_file(root / "transforms.json", _json(studio))
         exported.append(inst.id)
-    files = ("transforms_{" + ",".join(SPLITS) + "}.json + " if flavour == "synthetic" else "")
+    files = "transforms_{" + ",".join(SPLITS) + "}.json + " if flavour == "synthetic" else ""
     return {
         "instances": exported,
         "flavour": flavour,

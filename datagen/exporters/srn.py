@@ -123,9 +123,14 @@ def write(
     ``depth_range``: (near, far) to scale each instance into (see the module docstring).
     """
     background = check_background(background)
-    if resolution is not None and (isinstance(resolution, bool) or not isinstance(resolution, int)
-                                   or not 8 <= resolution <= 8192):
-        raise ValueError(f"resolution must be an integer side length from 8 to 8192, got {resolution!r}")
+    if resolution is not None and (
+        isinstance(resolution, bool)
+        or not isinstance(resolution, int)
+        or not 8 <= resolution <= 8192
+    ):
+        raise ValueError(
+            f"resolution must be an integer side length from 8 to 8192, got {resolution!r}"
+        )
     scales: dict[str, float] = {}
     lists = split_lists(ds)
     if split is not None:
@@ -155,7 +160,9 @@ def write(
             scale = depth_range_scale(inst, depth_range)[0] if depth_range else 1.0
             scales[inst.id] = scale
             root = dest / f"{inst.class_name}_{name}" / inst.name
-            write_file(root / "intrinsics.txt", intrinsics_txt(resized_K(K, W, side), side, side).encode())
+            write_file(
+                root / "intrinsics.txt", intrinsics_txt(resized_K(K, W, side), side, side).encode()
+            )
             if depth_range:
                 write_file(root / "scene_scale.txt", f"{scale!r}\n".encode())
             for i, v in enumerate(views):

@@ -90,7 +90,9 @@ def addon_prefs(addon: ModuleType):
 # Data writers (test side: trimesh and Pillow are fine here, never inside the add-on)
 
 
-def write_mesh(path: Path, verts: np.ndarray | None = None, faces: np.ndarray | None = None) -> Path:
+def write_mesh(
+    path: Path, verts: np.ndarray | None = None, faces: np.ndarray | None = None
+) -> Path:
     import trimesh
 
     if verts is None:
@@ -110,7 +112,15 @@ def write_png(path: Path, width: int, height: int, color=(255, 0, 0, 255)) -> Pa
     return path
 
 
-def random_views(rng: np.random.Generator, n: int, width: int, height: int, *, par: float = 1.0, rgb: bool = False):
+def random_views(
+    rng: np.random.Generator,
+    n: int,
+    width: int,
+    height: int,
+    *,
+    par: float = 1.0,
+    rgb: bool = False,
+):
     """Cameras looking roughly at the origin with varied focal length and principal point (the
     pixel aspect ``par`` = fx / fy is one per set: Blender keeps it per scene)."""
     from datagen import conventions as cv
@@ -132,12 +142,22 @@ def random_views(rng: np.random.Generator, n: int, width: int, height: int, *, p
             ]
         )
         views.append(
-            View(K=K, c2w=c2w, width=width, height=height, near=0.5, far=5.0, rgb=f"rgb/{i:06d}.png" if rgb else None)
+            View(
+                K=K,
+                c2w=c2w,
+                width=width,
+                height=height,
+                near=0.5,
+                far=5.0,
+                rgb=f"rgb/{i:06d}.png" if rgb else None,
+            )
         )
     return views
 
 
-def make_bundle(root: Path, views, *, mesh: bool = True, method: str = "onet", images: bool = False) -> Path:
+def make_bundle(
+    root: Path, views, *, mesh: bool = True, method: str = "onet", images: bool = False
+) -> Path:
     from datagen.bundle import bundle_json, write_bundle_json
     from datagen.dataset import write_cameras
 
@@ -170,10 +190,25 @@ def scene_fingerprint() -> dict:
 
     names = {
         kind: sorted(i.name for i in getattr(bpy.data, kind))
-        for kind in ("objects", "meshes", "cameras", "collections", "images", "materials", "lights", "node_groups")
+        for kind in (
+            "objects",
+            "meshes",
+            "cameras",
+            "collections",
+            "images",
+            "materials",
+            "lights",
+            "node_groups",
+        )
     }
     r = bpy.context.scene.render
-    names["render"] = (r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y)
+    names["render"] = (
+        r.resolution_x,
+        r.resolution_y,
+        r.resolution_percentage,
+        r.pixel_aspect_x,
+        r.pixel_aspect_y,
+    )
     names["scene_collection"] = sorted(c.name for c in bpy.context.scene.collection.children)
     names["active_collection"] = bpy.context.view_layer.active_layer_collection.name
     return names
@@ -187,7 +222,15 @@ def helpers():
         pass
 
     h = H()
-    for f in (write_mesh, write_png, random_views, make_bundle, scene_fingerprint, train_tiny_onet, torch_python):
+    for f in (
+        write_mesh,
+        write_png,
+        random_views,
+        make_bundle,
+        scene_fingerprint,
+        train_tiny_onet,
+        torch_python,
+    ):
         setattr(h, f.__name__, staticmethod(f))
     return h
 
@@ -203,7 +246,9 @@ def torch_python() -> str:
         return sys.executable
     named = os.environ.get("NS_TORCH_PYTHON")
     if not named:
-        pytest.fail("no torch here: set NS_TORCH_PYTHON to a Python with torch (scripts/test.sh does)")
+        pytest.fail(
+            "no torch here: set NS_TORCH_PYTHON to a Python with torch (scripts/test.sh does)"
+        )
     return named
 
 
@@ -239,24 +284,39 @@ def tiny_model(tmp_path_factory) -> dict[str, Path]:
     dataset = root / "ds"
     rng = np.random.default_rng(0)
     ids = ["sphere/000000", "sphere/000001"]
-    manifest = ds.new_manifest(seed=0, settings={}, classes=["sphere"], generator_version="tests", blender_version=None)
+    manifest = ds.new_manifest(
+        seed=0, settings={}, classes=["sphere"], generator_version="tests", blender_version=None
+    )
     K = cv.K_from_fov(40, 32, 32)
     views = [ds.View(K=K, c2w=cv.look_at(eye, np.zeros(3)), width=32, height=32, near=1.5, far=3.5)
              for eye in ([2.0, -1.5, 1.0], [-1.0, 2.5, 0.5])]  # fmt: skip
     for iid in ids:
         inst = dataset / iid
         pts = rng.uniform(-0.55, 0.55, (2048, 3)).astype(np.float32)
-        ds.write_points(inst / ds.POINTS, ds.Points(pts, np.linalg.norm(pts, axis=1) < 0.4, np.zeros(3, np.float32), 1.0))
+        ds.write_points(
+            inst / ds.POINTS,
+            ds.Points(pts, np.linalg.norm(pts, axis=1) < 0.4, np.zeros(3, np.float32), 1.0),
+        )
         n = rng.normal(size=(2048, 3))
         n /= np.linalg.norm(n, axis=1, keepdims=True)
-        ds.write_pointcloud(inst / ds.POINTCLOUD, ds.PointCloud((0.4 * n).astype(np.float32), n.astype(np.float32), np.zeros(3, np.float32), 1.0))
+        ds.write_pointcloud(
+            inst / ds.POINTCLOUD,
+            ds.PointCloud(
+                (0.4 * n).astype(np.float32), n.astype(np.float32), np.zeros(3, np.float32), 1.0
+            ),
+        )
         ds.write_cameras(inst / ds.CAMERAS, views)
         ds.atomic_write_json(inst / ds.PARAMS, {})
         manifest["instances"][iid] = {"seed": 0, "status": "complete"}
     ds.atomic_write_json(dataset / ds.MANIFEST, manifest)
     ds.write_splits(dataset, {"train": ids[:1], "val": ids[1:], "test": ids[1:]})
     run = root / "run"
-    return {"dataset": dataset, "checkpoint": train_tiny_onet(dataset, run), "instance": Path(ids[1]), "views": views}
+    return {
+        "dataset": dataset,
+        "checkpoint": train_tiny_onet(dataset, run),
+        "instance": Path(ids[1]),
+        "views": views,
+    }
 
 
 @pytest.fixture

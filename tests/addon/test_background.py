@@ -28,7 +28,7 @@ from datagen.manifest import MANIFEST_LOCK, FileLock
 # A child that starts a grandchild and sleeps, printing one progress line: what cancelling a job
 # must clean up (its whole process group). The real core never forks, so this one test keeps a
 # stand-in; every test of what core does runs the real one.
-PROCESS_TREE = r'''
+PROCESS_TREE = r"""
 import json, os, subprocess, sys, time
 from pathlib import Path
 args = sys.argv[1:]
@@ -40,7 +40,7 @@ g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
 (state / "pids").write_text(f"{os.getpid()} {g.pid}")
 print("NS_PROGRESS 1 4 loading checkpoint", flush=True)
 time.sleep(120)
-'''
+"""
 
 
 @pytest.fixture
@@ -103,7 +103,16 @@ def test_start_poll_cancel_through_operators(addon, process_tree, tmp_path: Path
     assert _alive(child) and _alive(grandchild)
 
     called = json.loads((process_tree["state"] / "argv.json").read_text())
-    assert called["argv"][:8] == ["-m", "core", "reconstruct", "--checkpoint", str(process_tree["ckpt"]), "--dataset", str(process_tree["dataset"]), "--instance"]
+    assert called["argv"][:8] == [
+        "-m",
+        "core",
+        "reconstruct",
+        "--checkpoint",
+        str(process_tree["ckpt"]),
+        "--dataset",
+        str(process_tree["dataset"]),
+        "--instance",
+    ]
     assert called["argv"][called["argv"].index("--out") + 1] == str(out)
     assert "--progress-lines" in called["argv"]
     ext_dir = Path(addon.__file__).resolve().parents[1]
@@ -137,20 +146,27 @@ def test_reconstruct_then_import_the_bundle(addon, real_core, tmp_path: Path) ->
     cams = _cams(coll)
     assert len(cams) == len(real_core["views"]) == 2
     for cam, v in zip(cams, real_core["views"], strict=True):
-        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5)
+        np.testing.assert_allclose(
+            np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5
+        )
     item = _job_item("reconstruct")
     assert item.state == "FINISHED" and "imported 2 camera" in item.message
     log = Path(item.log_path).read_text()
     assert "--method onet" in log.splitlines()[0] and "NS_PROGRESS" in log
 
 
-def test_failed_reconstruct_reports_the_childs_error(addon, real_core, helpers, tmp_path: Path) -> None:
+def test_failed_reconstruct_reports_the_childs_error(
+    addon, real_core, helpers, tmp_path: Path
+) -> None:
     """The real core refuses a file that is not a checkpoint; its ``error:`` line is the report."""
     bad = tmp_path / "model.pt"
     bad.write_bytes(b"not really")
     before = helpers.scene_fingerprint()
     args = {**real_core["args"], "checkpoint": str(bad)}
-    with pytest.raises(RuntimeError, match=r"reconstruct: failed: exit code 1: .*model\.pt: not a readable checkpoint"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"reconstruct: failed: exit code 1: .*model\.pt: not a readable checkpoint",
+    ):
         bpy.ops.ns.reconstruct(out=str(tmp_path / "b"), **args)
     assert helpers.scene_fingerprint() == before
     assert not (tmp_path / "b").exists()
@@ -193,11 +209,17 @@ def test_reconstruct_from_the_selection(addon, real_core, scratch: Path, tmp_pat
     for v, e in zip(views, expected, strict=True):
         np.testing.assert_allclose(v.c2w, e.c2w, atol=1e-6)
         np.testing.assert_allclose(v.K, e.K, atol=1e-9)
-    (coll,) = [c for c in bpy.context.scene.collection.children if c.name.startswith("onet selection/input")]
+    (coll,) = [
+        c
+        for c in bpy.context.scene.collection.children
+        if c.name.startswith("onet selection/input")
+    ]
     cams = _cams(coll)
     assert len(cams) == 2
     for cam, v in zip(cams, views, strict=True):
-        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5)
+        np.testing.assert_allclose(
+            np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5
+        )
         img = cam.data.background_images[0].image
         assert img.packed_file is not None and tuple(img.size) == (64, 64)  # survived the deletion
     # core took the frame from pointcloud.npz (the instance has no points.npz): the selection's
@@ -241,7 +263,9 @@ def test_reconstruct_from_the_selection_cleans_up_on_failure_and_cancel(addon, r
 
 def test_reconstruct_refuses_a_missing_checkpoint(addon, addon_prefs, tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match=r"nope\.pt: checkpoint file is missing"):
-        bpy.ops.ns.reconstruct(checkpoint=str(tmp_path / "nope.pt"), dataset=str(tmp_path), instance="a/b", mode="WAIT")
+        bpy.ops.ns.reconstruct(
+            checkpoint=str(tmp_path / "nope.pt"), dataset=str(tmp_path), instance="a/b", mode="WAIT"
+        )
 
 
 def _datagen_cli_available() -> bool:
@@ -249,13 +273,23 @@ def _datagen_cli_available() -> bool:
     return (root / "datagen" / "cli.py").is_file()
 
 
-@pytest.mark.skipif(not _datagen_cli_available(), reason="python -m datagen render is not in the repo yet")
+@pytest.mark.skipif(
+    not _datagen_cli_available(), reason="python -m datagen render is not in the repo yet"
+)
 def test_render_dataset_from_the_operator(addon, addon_prefs, tmp_path: Path) -> None:
     """The real datagen CLI, run by the operator as a child with the extension's datagen."""
     addon_prefs.log_dir = str(tmp_path / "logs")
     out = tmp_path / "ds"
     r = bpy.ops.ns.render_dataset(
-        out=str(out), classes="chair", instances=1, views=2, resolution=32, samples=4, seed=3, mode="WAIT", timeout=80
+        out=str(out),
+        classes="chair",
+        instances=1,
+        views=2,
+        resolution=32,
+        samples=4,
+        seed=3,
+        mode="WAIT",
+        timeout=80,
     )
     assert r == {"FINISHED"}
     item = _job_item("dataset")
@@ -271,17 +305,23 @@ def test_render_dataset_from_the_operator(addon, addon_prefs, tmp_path: Path) ->
     assert len(views) == 2 and views[0].width == 32
     assert read_rgba(inst.path(views[0].rgb)).shape == (32, 32, 4)
     # and it imports back with exact cameras
-    assert bpy.ops.ns.import_dataset_instance(directory=str(inst.root), images="BACKGROUND") == {"FINISHED"}
+    assert bpy.ops.ns.import_dataset_instance(directory=str(inst.root), images="BACKGROUND") == {
+        "FINISHED"
+    }
     cams = sorted((o for o in bpy.data.objects if o.type == "CAMERA"), key=lambda o: o.name)
     for cam, v in zip(cams, views, strict=True):
-        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5)
+        np.testing.assert_allclose(
+            np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5
+        )
 
 
 def _cube_scene():
     bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.3, -0.2, 0.5))
     cube = bpy.context.active_object
     cube.scale = (2.0, 1.0, 1.0)  # 2 x 1 x 1, centred at (0.3, -0.2, 0.5)
-    bpy.ops.mesh.primitive_uv_sphere_add(radius=0.3, location=(5, 5, 5))  # not selected: not rendered
+    bpy.ops.mesh.primitive_uv_sphere_add(
+        radius=0.3, location=(5, 5, 5)
+    )  # not selected: not rendered
     other = bpy.context.active_object
     other.select_set(False)
     cube.select_set(True)
@@ -294,15 +334,31 @@ def test_render_selection_into_a_dataset(addon, addon_prefs, helpers, tmp_path: 
     _cube, other = _cube_scene()
     scene = bpy.context.scene
     r = scene.render
-    settings_before = (r.engine, r.resolution_x, r.resolution_y, r.filepath, r.film_transparent, scene.camera)
+    settings_before = (
+        r.engine,
+        r.resolution_x,
+        r.resolution_y,
+        r.filepath,
+        r.film_transparent,
+        scene.camera,
+    )
     before = helpers.scene_fingerprint()
     out = tmp_path / "mine"
-    res = bpy.ops.ns.render_selection(out=str(out), views=2, resolution=32, samples=4, mode="WAIT", timeout=80)
+    res = bpy.ops.ns.render_selection(
+        out=str(out), views=2, resolution=32, samples=4, mode="WAIT", timeout=80
+    )
     assert res == {"FINISHED"}
     after = helpers.scene_fingerprint()
     after["images"].remove("Render Result")  # what any render leaves, as in Blender's UI
     assert after == before  # temporary camera/sun gone, settings back
-    assert (r.engine, r.resolution_x, r.resolution_y, r.filepath, r.film_transparent, scene.camera) == settings_before
+    assert (
+        r.engine,
+        r.resolution_x,
+        r.resolution_y,
+        r.filepath,
+        r.film_transparent,
+        scene.camera,
+    ) == settings_before
     assert not other.hide_render
 
     ds = Dataset(out)
@@ -342,13 +398,17 @@ def test_render_selection_into_a_dataset(addon, addon_prefs, helpers, tmp_path: 
     np.testing.assert_allclose([co.min(axis=0), co.max(axis=0)], [lo, hi], atol=1e-5)
 
 
-def test_cancel_selection_render_leaves_nothing(addon, addon_prefs, helpers, tmp_path: Path) -> None:
+def test_cancel_selection_render_leaves_nothing(
+    addon, addon_prefs, helpers, tmp_path: Path
+) -> None:
     addon_prefs.log_dir = str(tmp_path / "logs")
     _cube_scene()
     before = helpers.scene_fingerprint()
     out = tmp_path / "mine"
     runner = _runner(addon)
-    assert bpy.ops.ns.render_selection(out=str(out), views=5, resolution=16, samples=1, mode="ASYNC") == {"FINISHED"}
+    assert bpy.ops.ns.render_selection(
+        out=str(out), views=5, resolution=16, samples=1, mode="ASYNC"
+    ) == {"FINISHED"}
     for _ in range(3):  # prepare, mesh files, first view
         runner.poll("selection")
     assert runner.is_running("selection")
@@ -361,7 +421,9 @@ def test_cancel_selection_render_leaves_nothing(addon, addon_prefs, helpers, tmp
     assert list((out / "selection").iterdir()) == []  # no .tmp- leftovers
 
 
-def test_selection_manifest_update_takes_the_manifest_lock(addon, addon_prefs, tmp_path: Path) -> None:
+def test_selection_manifest_update_takes_the_manifest_lock(
+    addon, addon_prefs, tmp_path: Path
+) -> None:
     """Adding the selection to a dataset whose manifest a render run is updating: the add-on waits
     for the run's manifest lock and re-reads the manifest under it, so neither record is lost.
     (Without the lock the run's write, from the copy it read before, would drop the selection's.)"""
@@ -371,7 +433,9 @@ def test_selection_manifest_update_takes_the_manifest_lock(addon, addon_prefs, t
     assert bpy.ops.ns.render_selection(out=str(out), instance_name="first", views=1, resolution=16, samples=1,
                                        mode="WAIT", timeout=120) == {"FINISHED"}  # fmt: skip
     lock = FileLock(out / MANIFEST_LOCK)
-    assert lock.acquire(blocking=False)  # a render run's read-modify-write, as datagen.manifest does it
+    assert lock.acquire(
+        blocking=False
+    )  # a render run's read-modify-write, as datagen.manifest does it
     stale = read_json(out / MANIFEST)
     hold = 4.0
 
@@ -395,5 +459,9 @@ def test_selection_manifest_update_takes_the_manifest_lock(addon, addon_prefs, t
     assert set(doc["instances"]) == {"selection/first", "selection/second", "chair/000000"}
     assert sorted(doc["classes"]) == ["selection"]
     rec = doc["instances"]["selection/second"]
-    assert rec["status"] == "complete" and "rgb/000000.png" in rec["sha256"] and "points.npz" not in rec["sha256"]
+    assert (
+        rec["status"] == "complete"
+        and "rgb/000000.png" in rec["sha256"]
+        and "points.npz" not in rec["sha256"]
+    )
     assert Dataset(out).instance_ids() == ["selection/first", "selection/second"]

@@ -47,7 +47,11 @@ def case_bundle_not_json(helpers, tmp: Path):
 def case_bundle_unknown_version(helpers, tmp: Path):
     b = _bundle(helpers, tmp / "b")
     _edit_json(b / "bundle.json", lambda d: d.update(format_version=99))
-    return "import_bundle", {"filepath": str(b)}, r"bundle\.json: format_version 99 is not supported"
+    return (
+        "import_bundle",
+        {"filepath": str(b)},
+        r"bundle\.json: format_version 99 is not supported",
+    )
 
 
 def case_bundle_mesh_missing(helpers, tmp: Path):
@@ -63,25 +67,39 @@ def case_bundle_cameras_not_rigid(helpers, tmp: Path):
         d["views"][2]["c2w"][0][0] *= 2.0
 
     _edit_json(b / "cameras.json", scale_one)
-    return "import_bundle", {"filepath": str(b)}, r"cameras\.json: views\[2\]: c2w is not a rigid transform"
+    return (
+        "import_bundle",
+        {"filepath": str(b)},
+        r"cameras\.json: views\[2\]: c2w is not a rigid transform",
+    )
 
 
 def case_bundle_cameras_unknown_version(helpers, tmp: Path):
     b = _bundle(helpers, tmp / "b")
     _edit_json(b / "cameras.json", lambda d: d.update(format_version=7))
-    return "import_bundle", {"filepath": str(b)}, r"cameras\.json: format_version 7 is not supported"
+    return (
+        "import_bundle",
+        {"filepath": str(b)},
+        r"cameras\.json: format_version 7 is not supported",
+    )
 
 
 def case_bundle_image_missing(helpers, tmp: Path):
     b = _bundle(helpers, tmp / "b", images=True)
     (b / "rgb" / "000001.png").unlink()
-    return "import_bundle", {"filepath": str(b), "images": "BACKGROUND"}, r"000001\.png: image of views\[1\]"
+    return (
+        "import_bundle",
+        {"filepath": str(b), "images": "BACKGROUND"},
+        r"000001\.png: image of views\[1\]",
+    )
 
 
 def case_mesh_rejected_by_blender(helpers, tmp: Path):
     """The header looks fine to our check; Blender's importer fails after the collection exists."""
     b = _bundle(helpers, tmp / "b")
-    (b / "mesh.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float q\nend_header\n1\n2\n3\n")
+    (b / "mesh.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float q\nend_header\n1\n2\n3\n"
+    )
     _edit_json(b / "bundle.json", lambda d: None)
     return "import_bundle", {"filepath": str(b)}, r"mesh\.ply: Blender's importer failed"
 
@@ -90,7 +108,11 @@ def case_image_undecodable_halfway(helpers, tmp: Path):
     """Mesh and two cameras with image planes exist when the third image fails to load."""
     b = _bundle(helpers, tmp / "b", images=True)
     (b / "rgb" / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n but not really")
-    return "import_bundle", {"filepath": str(b), "images": "PLANE"}, r"000002\.png: not a readable image"
+    return (
+        "import_bundle",
+        {"filepath": str(b), "images": "PLANE"},
+        r"000002\.png: not a readable image",
+    )
 
 
 def case_instance_no_cameras(helpers, tmp: Path):
@@ -100,7 +122,11 @@ def case_instance_no_cameras(helpers, tmp: Path):
 
 
 def _nerf(tmp: Path, frames=None, **top) -> Path:
-    frames = frames if frames is not None else [{"file_path": "./r_0", "transform_matrix": np.eye(4).tolist()}]
+    frames = (
+        frames
+        if frames is not None
+        else [{"file_path": "./r_0", "transform_matrix": np.eye(4).tolist()}]
+    )
     path = tmp / "transforms.json"
     path.write_text(json.dumps({"camera_angle_x": 0.7, "w": 20, "h": 10, **top, "frames": frames}))
     return path
@@ -113,17 +139,35 @@ def case_nerf_not_json(helpers, tmp: Path):
 
 
 def case_nerf_frame_without_matrix(helpers, tmp: Path):
-    frames = [{"file_path": "./r_0", "transform_matrix": np.eye(4).tolist()}, {"file_path": "./r_1"}]
-    return "import_nerf", {"filepath": str(_nerf(tmp, frames))}, r"transforms\.json: frames\[1\]\.transform_matrix is missing"
+    frames = [
+        {"file_path": "./r_0", "transform_matrix": np.eye(4).tolist()},
+        {"file_path": "./r_1"},
+    ]
+    return (
+        "import_nerf",
+        {"filepath": str(_nerf(tmp, frames))},
+        r"transforms\.json: frames\[1\]\.transform_matrix is missing",
+    )
 
 
 def case_nerf_images_missing(helpers, tmp: Path):
-    return "import_nerf", {"filepath": str(_nerf(tmp)), "images": "PLANE"}, r"r_0\.png: image is missing"
+    return (
+        "import_nerf",
+        {"filepath": str(_nerf(tmp)), "images": "PLANE"},
+        r"r_0\.png: image is missing",
+    )
 
 
 def case_nerf_no_size_no_image(helpers, tmp: Path):
     p = tmp / "transforms.json"
-    p.write_text(json.dumps({"camera_angle_x": 0.7, "frames": [{"file_path": "./r_0", "transform_matrix": np.eye(4).tolist()}]}))
+    p.write_text(
+        json.dumps(
+            {
+                "camera_angle_x": 0.7,
+                "frames": [{"file_path": "./r_0", "transform_matrix": np.eye(4).tolist()}],
+            }
+        )
+    )
     return "import_nerf", {"filepath": str(p)}, r"r_0\.png: frames\[0\]\.: no w/h"
 
 
@@ -137,22 +181,36 @@ def case_nerf_mirrored_camera(helpers, tmp: Path):
     """A negative scale is no camera Blender renders (a mirror), scaled or not."""
     T = np.diag([-2.0, 2.0, 2.0, 1.0])
     frames = [{"file_path": "./r_0", "transform_matrix": T.tolist()}]
-    return "import_nerf", {"filepath": str(_nerf(tmp, frames))}, (
-        r"transforms\.json: frames\[0\]\.transform_matrix: c2w is not a rigid transform .*; "
-        r"it is not a scaled camera either: the matrix mirrors"
+    return (
+        "import_nerf",
+        {"filepath": str(_nerf(tmp, frames))},
+        (
+            r"transforms\.json: frames\[0\]\.transform_matrix: c2w is not a rigid transform .*; "
+            r"it is not a scaled camera either: the matrix mirrors"
+        ),
     )
 
 
 def case_nerf_sheared_camera(helpers, tmp: Path):
     """A rotated camera under a non-uniformly scaled parent: its axes are not perpendicular."""
     T = np.eye(4)
-    T[:3, :3] = np.diag([1.0, 3.0, 1.0]) @ np.array([[0.8, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]])
+    T[:3, :3] = np.diag([1.0, 3.0, 1.0]) @ np.array(
+        [[0.8, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]]
+    )
     frames = [{"file_path": "./r_0", "transform_matrix": T.tolist()}]
-    return "import_nerf", {"filepath": str(_nerf(tmp, frames))}, r"frames\[0\]\.transform_matrix: .*the axes are not perpendicular"
+    return (
+        "import_nerf",
+        {"filepath": str(_nerf(tmp, frames))},
+        r"frames\[0\]\.transform_matrix: .*the axes are not perpendicular",
+    )
 
 
 def case_nerf_size_below_a_pixel(helpers, tmp: Path):
-    return "import_nerf", {"filepath": str(_nerf(tmp, w=0.5))}, r"transforms\.json: frames\[0\]\.w and h must be at least 1 pixel"
+    return (
+        "import_nerf",
+        {"filepath": str(_nerf(tmp, w=0.5))},
+        r"transforms\.json: frames\[0\]\.w and h must be at least 1 pixel",
+    )
 
 
 def case_instance_cameras_without_conventions(helpers, tmp: Path):
@@ -162,7 +220,11 @@ def case_instance_cameras_without_conventions(helpers, tmp: Path):
     inst = tmp / "ds" / "chair" / "000000"
     write_cameras(inst / "cameras.json", helpers.random_views(np.random.default_rng(1), 2, 16, 16))
     _edit_json(inst / "cameras.json", lambda d: d.pop("conventions"))
-    return "import_dataset_instance", {"directory": str(inst)}, r"cameras\.json: missing key 'conventions'"
+    return (
+        "import_dataset_instance",
+        {"directory": str(inst)},
+        r"cameras\.json: missing key 'conventions'",
+    )
 
 
 def case_instance_mesh_without_its_frame(helpers, tmp: Path):
@@ -172,7 +234,11 @@ def case_instance_mesh_without_its_frame(helpers, tmp: Path):
     inst = tmp / "ds" / "chair" / "000000"
     write_cameras(inst / "cameras.json", helpers.random_views(np.random.default_rng(1), 2, 16, 16))
     helpers.write_mesh(inst / "mesh.ply")
-    return "import_dataset_instance", {"directory": str(inst)}, r"000000: neither pointcloud\.npz nor points\.npz is there"
+    return (
+        "import_dataset_instance",
+        {"directory": str(inst)},
+        r"000000: neither pointcloud\.npz nor points\.npz is there",
+    )
 
 
 def case_srn_no_intrinsics(helpers, tmp: Path):
@@ -194,7 +260,9 @@ CASES = [f for name, f in sorted(globals().items()) if name.startswith("case_")]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.__name__.removeprefix("case_") for c in CASES])
-def test_bad_input_reports_and_leaves_scene_unchanged(case, populated, helpers, tmp_path: Path) -> None:
+def test_bad_input_reports_and_leaves_scene_unchanged(
+    case, populated, helpers, tmp_path: Path
+) -> None:
     op_name, kwargs, message = case(helpers, tmp_path)
     before = helpers.scene_fingerprint()
     assert before == populated
@@ -227,4 +295,6 @@ def test_halfway_failure_really_was_halfway(addon, helpers, tmp_path: Path) -> N
     finally:
         importers.create_cameras = real
     assert created and created[0] >= 1  # the mesh existed before the cameras started
-    assert len(bpy.data.objects) == 0 and len(bpy.data.collections) == 0 and len(bpy.data.images) == 0
+    assert (
+        len(bpy.data.objects) == 0 and len(bpy.data.collections) == 0 and len(bpy.data.images) == 0
+    )

@@ -23,7 +23,7 @@ import numpy as np
 BLOCKED = ("trimesh", "OpenEXR", "Imath", "PIL", "manifold3d", "igl", "tqdm", "scipy", "skimage", "torch", "core",
            "embreex", "xatlas", "yaml")  # fmt: skip
 
-SCRIPT = r'''
+SCRIPT = r"""
 import importlib.abc, json, sys
 BLOCKED = set(json.loads(sys.argv[1]))
 tried = []
@@ -70,10 +70,12 @@ finally:
     addon_utils.disable(MODULE, default_set=True)
 report["tried"] = sorted(set(tried))
 print("REPORT " + json.dumps(report))
-'''
+"""
 
 
-def test_the_addon_needs_nothing_blenders_python_lacks(extension_zip: Path, helpers, tmp_path: Path) -> None:
+def test_the_addon_needs_nothing_blenders_python_lacks(
+    extension_zip: Path, helpers, tmp_path: Path
+) -> None:
     from datagen import conventions as cv
     from datagen import dataset as ds
     from datagen.exporters import export
@@ -83,11 +85,15 @@ def test_the_addon_needs_nothing_blenders_python_lacks(extension_zip: Path, help
     bundle = helpers.make_bundle(tmp_path / "bundle", helpers.random_views(np.random.default_rng(0), 2, 20, 16, rgb=True),
                                  images=True)  # fmt: skip
     src = tmp_path / "src"
-    manifest = ds.new_manifest(seed=0, settings={}, classes=["ball"], generator_version="t", blender_version=None)
+    manifest = ds.new_manifest(
+        seed=0, settings={}, classes=["ball"], generator_version="t", blender_version=None
+    )
     with new_instance(src / "ball" / "000000") as w:
         w.write_params({})
         w.write_mesh(np.eye(3), [[0, 1, 2]])
-        w.write_pointcloud(ds.PointCloud(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), [0, 0, 0], 1.0))
+        w.write_pointcloud(
+            ds.PointCloud(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), [0, 0, 0], 1.0)
+        )
         for i in range(3):
             v = InstanceWriter.view(i, cv.K_from_fov(40, 16, 16), cv.look_at([2.0, 0.5 * i - 0.5, 1.0], [0, 0, 0]),
                                     16, 16, 1.5, 3.0, depth=False, normal=False)  # fmt: skip
@@ -97,7 +103,12 @@ def test_the_addon_needs_nothing_blenders_python_lacks(extension_zip: Path, help
     nerf = export(src, "nerf", tmp_path / "nerf") / "ball" / "000000" / "transforms_train.json"
 
     home = tmp_path / "home"
-    env = {**os.environ, "HOME": str(home), "BLENDER_USER_RESOURCES": str(home / "blender"), "PYTHONNOUSERSITE": "1"}
+    env = {
+        **os.environ,
+        "HOME": str(home),
+        "BLENDER_USER_RESOURCES": str(home / "blender"),
+        "PYTHONNOUSERSITE": "1",
+    }
     env.pop("PYTHONPATH", None)  # only what the extension ships, never the checkout
     args = {"zip": str(extension_zip), "out": str(tmp_path / "out"), "logs": str(tmp_path / "logs"),
             "bundle": str(bundle), "nerf": str(nerf), "png": str(tmp_path / "scene.png")}  # fmt: skip
@@ -106,7 +117,13 @@ def test_the_addon_needs_nothing_blenders_python_lacks(extension_zip: Path, help
     lines = [line for line in proc.stdout.splitlines() if line.startswith("REPORT ")]
     assert proc.returncode == 0 and lines, (proc.stdout[-3000:], proc.stderr[-3000:])
     report = json.loads(lines[-1].removeprefix("REPORT "))
-    for step in ("render_selection", "import_instance", "import_bundle", "import_nerf", "export_scene"):
+    for step in (
+        "render_selection",
+        "import_instance",
+        "import_bundle",
+        "import_nerf",
+        "export_scene",
+    ):
         assert report[step] == ["FINISHED"], (step, report)
     assert report["cameras"] >= 2 + 2 + 1  # selection views, bundle views, NeRF train frames
     # The real code paths ran, from the extension's own datagen copy.
@@ -116,5 +133,7 @@ def test_the_addon_needs_nothing_blenders_python_lacks(extension_zip: Path, help
     assert report["tried"] == [], report["tried"]
     # What it wrote is the dataset format.
     inst = ds.Dataset(tmp_path / "out").instance("selection/pair")
-    assert len(inst.views()) == 2 and inst.load_depth(1).shape == (24, 24) and not inst.has(ds.POINTS)
+    assert (
+        len(inst.views()) == 2 and inst.load_depth(1).shape == (24, 24) and not inst.has(ds.POINTS)
+    )
     assert (tmp_path / "scene.png").is_file()

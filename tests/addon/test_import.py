@@ -28,7 +28,9 @@ def blender_project(cam_obj, points: np.ndarray) -> np.ndarray:
     r = scene.render
     W = int(r.resolution_x * r.resolution_percentage / 100)
     H = int(r.resolution_y * r.resolution_percentage / 100)
-    ndc = np.array([tuple(world_to_camera_view(scene, cam_obj, Vector(p.tolist()))) for p in points])
+    ndc = np.array(
+        [tuple(world_to_camera_view(scene, cam_obj, Vector(p.tolist()))) for p in points]
+    )
     return cv.blender_ndc_to_pixels(ndc[:, :2], W, H)
 
 
@@ -58,7 +60,9 @@ def cams_of(collection) -> list:
     [(64, 48, 1.0), (30, 50, 1.0), (40, 40, 1.25), (36, 60, 0.8)],
     ids=["landscape", "portrait", "square-par", "portrait-par"],
 )
-def test_bundle_cameras_reproduce_K_and_c2w(addon, helpers, tmp_path: Path, W: int, H: int, par: float) -> None:
+def test_bundle_cameras_reproduce_K_and_c2w(
+    addon, helpers, tmp_path: Path, W: int, H: int, par: float
+) -> None:
     rng = np.random.default_rng(W * 1000 + H)
     views = helpers.random_views(rng, 5, W, H, par=par)
     bundle = helpers.make_bundle(tmp_path / "bundle", views)
@@ -73,7 +77,9 @@ def test_bundle_cameras_reproduce_K_and_c2w(addon, helpers, tmp_path: Path, W: i
     for cam, v in zip(cams, views, strict=True):
         assert cam.data.sensor_fit == "HORIZONTAL"  # explicit, never AUTO
         assert_reproduces(cam, v.K, v.c2w, W, H, rng)
-        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-6)
+        np.testing.assert_allclose(
+            np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-6
+        )
         np.testing.assert_allclose(np.array(cam["ns_K"]).reshape(3, 3), v.K)
         # frusta sized to the scene: the box is ~1.2 across, cameras 1.5-3 away
         assert 0.05 < cam.data.display_size < 0.6
@@ -103,7 +109,9 @@ def test_bundle_python_api_returns_objects(addon, helpers, tmp_path: Path) -> No
     views = helpers.random_views(np.random.default_rng(1), 4, 32, 24, rgb=True)
     bundle = helpers.make_bundle(tmp_path / "b", views, images=True)
     importers = __import__(f"{addon.__name__}.importers", fromlist=["x"])
-    res = importers.import_bundle(bundle, bpy.context, importers.ImportOptions(images="PLANE", renderable_frusta=True))
+    res = importers.import_bundle(
+        bundle, bpy.context, importers.ImportOptions(images="PLANE", renderable_frusta=True)
+    )
     assert len(res.cameras) == 4 and len(res.meshes) == 1
     planes = [o for o in res.objects if o.name.endswith(" image")]
     assert len(planes) == 4 and all(p.parent in res.cameras for p in planes)
@@ -119,7 +127,9 @@ def test_bundle_python_api_returns_objects(addon, helpers, tmp_path: Path) -> No
     assert len(bpy.data.images) == 4  # one per view's file
 
 
-def test_dataset_instance_with_loc_scale_and_background_images(addon, helpers, tmp_path: Path) -> None:
+def test_dataset_instance_with_loc_scale_and_background_images(
+    addon, helpers, tmp_path: Path
+) -> None:
     rng = np.random.default_rng(3)
     inst = tmp_path / "ds" / "chair" / "000000"
     views = helpers.random_views(rng, 3, 40, 30, rgb=True)
@@ -128,13 +138,20 @@ def test_dataset_instance_with_loc_scale_and_background_images(addon, helpers, t
         helpers.write_png(inst / v.rgb, 40, 30)
     helpers.write_mesh(inst / "mesh.ply")
     loc, scale = np.array([0.5, -0.25, 1.0], np.float32), 2.0
-    write_pointcloud(inst / "pointcloud.npz", PointCloud(np.zeros((4, 3)), np.tile([0, 0, 1.0], (4, 1)), loc, scale))
-    assert bpy.ops.ns.import_dataset_instance(directory=str(inst), images="BACKGROUND") == {"FINISHED"}
+    write_pointcloud(
+        inst / "pointcloud.npz",
+        PointCloud(np.zeros((4, 3)), np.tile([0, 0, 1.0], (4, 1)), loc, scale),
+    )
+    assert bpy.ops.ns.import_dataset_instance(directory=str(inst), images="BACKGROUND") == {
+        "FINISHED"
+    }
     coll = bpy.context.scene.collection.children[0]
     assert coll.name.startswith("chair/000000")
     (mesh,) = [o for o in coll.all_objects if o.type == "MESH"]
     np.testing.assert_allclose(np.array(mesh.matrix_world)[:3, 3], loc, atol=1e-6)
-    np.testing.assert_allclose(np.array(mesh.dimensions), np.array([1.0, 0.6, 0.4]) * scale, atol=1e-5)
+    np.testing.assert_allclose(
+        np.array(mesh.dimensions), np.array([1.0, 0.6, 0.4]) * scale, atol=1e-5
+    )
     for cam, v in zip(cams_of(coll), views, strict=True):
         assert_reproduces(cam, v.K, v.c2w, 40, 30, rng)
         assert cam.data.show_background_images
@@ -165,8 +182,12 @@ def test_nerf_synthetic_camera_angle_x(addon, helpers, tmp_path: Path) -> None:
     for i in range(3):
         helpers.write_png(root / "train" / f"r_{i}.png", 50, 40)
     angle = 0.6911112070083618  # the lego scene's
-    (root / "transforms_train.json").write_text(json.dumps({"camera_angle_x": angle, "frames": frames}))
-    assert bpy.ops.ns.import_nerf(filepath=str(root / "transforms_train.json"), images="PLANE") == {"FINISHED"}
+    (root / "transforms_train.json").write_text(
+        json.dumps({"camera_angle_x": angle, "frames": frames})
+    )
+    assert bpy.ops.ns.import_nerf(filepath=str(root / "transforms_train.json"), images="PLANE") == {
+        "FINISHED"
+    }
     coll = bpy.context.scene.collection.children[0]
     cams = cams_of(coll)
     assert len(cams) == 3
@@ -174,7 +195,9 @@ def test_nerf_synthetic_camera_angle_x(addon, helpers, tmp_path: Path) -> None:
     K = np.array([[fx, 0, 25.0], [0, fx, 20.0], [0, 0, 1]])
     for cam in cams:
         i = int(cam.name.rsplit("_", 1)[1])
-        np.testing.assert_allclose(np.array(cam.matrix_world), mws[i], atol=1e-6)  # matrix_world as is
+        np.testing.assert_allclose(
+            np.array(cam.matrix_world), mws[i], atol=1e-6
+        )  # matrix_world as is
         assert_reproduces(cam, K, cv.matrix_world_to_c2w(mws[i]), 50, 40, rng)
 
 
@@ -215,7 +238,9 @@ def test_srn_folder_integer_pixel_centres(addon, helpers, tmp_path: Path) -> Non
         eye = rng.normal(size=3)
         c2w = cv.look_at(eye / np.linalg.norm(eye) * 1.5, np.zeros(3))
         c2ws.append(c2w)
-        (root / "pose" / f"{i:06d}.txt").write_text(" ".join(f"{x:.17g}" for x in c2w.reshape(-1)) + "\n")
+        (root / "pose" / f"{i:06d}.txt").write_text(
+            " ".join(f"{x:.17g}" for x in c2w.reshape(-1)) + "\n"
+        )
         helpers.write_png(root / "rgb" / f"{i:06d}.png", 32, 32)
     assert bpy.ops.ns.import_srn(directory=str(root), images="BACKGROUND") == {"FINISHED"}
     coll = bpy.context.scene.collection.children[0]
@@ -230,7 +255,9 @@ def test_srn_folder_integer_pixel_centres(addon, helpers, tmp_path: Path) -> Non
 def test_importers_leave_active_collection_and_selection(addon, helpers, tmp_path: Path) -> None:
     keep = bpy.data.collections.new("user stuff")
     bpy.context.scene.collection.children.link(keep)
-    bundle = helpers.make_bundle(tmp_path / "b", helpers.random_views(np.random.default_rng(2), 2, 16, 16))
+    bundle = helpers.make_bundle(
+        tmp_path / "b", helpers.random_views(np.random.default_rng(2), 2, 16, 16)
+    )
     layer = bpy.context.view_layer.layer_collection.children["user stuff"]
     bpy.context.view_layer.active_layer_collection = layer
     bpy.ops.ns.import_bundle(filepath=str(bundle))
@@ -239,7 +266,9 @@ def test_importers_leave_active_collection_and_selection(addon, helpers, tmp_pat
 
 
 @pytest.mark.parametrize("kind", ["mesh_obj", "mesh_glb"])
-def test_bundle_textured_mesh_lands_in_the_world_frame(addon, helpers, tmp_path: Path, kind: str) -> None:
+def test_bundle_textured_mesh_lands_in_the_world_frame(
+    addon, helpers, tmp_path: Path, kind: str
+) -> None:
     """core's textured export (trimesh, world coordinates as is) imports in the same place as
     mesh.ply, whichever file; the glTF importer's Y-up turn is undone."""
     import trimesh
@@ -254,13 +283,23 @@ def test_bundle_textured_mesh_lands_in_the_world_frame(addon, helpers, tmp_path:
     box.export(root / rel)
     doc = json.loads((root / "bundle.json").read_text())
     doc["files"][kind] = rel
-    write_bundle_json(root, bundle_json(**{k: doc[k] for k in ("method", "files", "source", "config", "metrics", "versions", "seed")}))
+    write_bundle_json(
+        root,
+        bundle_json(
+            **{
+                k: doc[k]
+                for k in ("method", "files", "source", "config", "metrics", "versions", "seed")
+            }
+        ),
+    )
     bpy.ops.ns.import_bundle(filepath=str(root), textured=True)
     coll = bpy.context.scene.collection.children[0]
     meshes = [o for o in coll.all_objects if o.type == "MESH"]
     assert meshes
     bpy.context.view_layer.update()
-    co = np.vstack([np.array([tuple(o.matrix_world @ v.co) for v in o.data.vertices]) for o in meshes])
+    co = np.vstack(
+        [np.array([tuple(o.matrix_world @ v.co) for v in o.data.vertices]) for o in meshes]
+    )
     np.testing.assert_allclose(co.min(axis=0), [-0.3, 0.0, 0.3], atol=1e-5)
     np.testing.assert_allclose(co.max(axis=0), [0.7, 0.6, 0.7], atol=1e-5)
 
@@ -280,15 +319,27 @@ def test_bundle_images_come_from_the_source_instance(addon, helpers, tmp_path: P
     root = helpers.make_bundle(tmp_path / "bundle", bare)
     doc = json.loads((root / "bundle.json").read_text())
     doc["source"] = {"dataset": str(tmp_path / "ds"), "instance": "chair/000004"}
-    write_bundle_json(root, bundle_json(**{k: doc[k] for k in ("method", "files", "source", "config", "metrics", "versions", "seed")}))
+    write_bundle_json(
+        root,
+        bundle_json(
+            **{
+                k: doc[k]
+                for k in ("method", "files", "source", "config", "metrics", "versions", "seed")
+            }
+        ),
+    )
     bpy.ops.ns.import_bundle(filepath=str(root), images="BACKGROUND")
     cams = cams_of(bpy.context.scene.collection.children[0])
     assert len(cams) == 3
     for cam, v in zip(cams, views, strict=True):
-        assert Path(cam.data.background_images[0].image.filepath).resolve() == (inst / v.rgb).resolve()
+        assert (
+            Path(cam.data.background_images[0].image.filepath).resolve() == (inst / v.rgb).resolve()
+        )
 
 
-def test_empty_reconstruction_imports_the_cameras_with_a_warning(addon, helpers, tmp_path: Path) -> None:
+def test_empty_reconstruction_imports_the_cameras_with_a_warning(
+    addon, helpers, tmp_path: Path
+) -> None:
     """core writes a 0-vertex mesh.ply when nothing crosses the threshold; that is a valid bundle."""
     views = helpers.random_views(np.random.default_rng(12), 2, 16, 16)
     root = helpers.make_bundle(tmp_path / "b", views)
@@ -314,16 +365,22 @@ def _nerf_source(root: Path) -> list:
     from datagen.writers import InstanceWriter, new_instance
 
     rng = np.random.default_rng(21)
-    manifest = ds.new_manifest(seed=0, settings={}, classes=["ball"], generator_version="t", blender_version=None)
+    manifest = ds.new_manifest(
+        seed=0, settings={}, classes=["ball"], generator_version="t", blender_version=None
+    )
     K = cv.K_from_fov(45, 32, 24)
     with new_instance(root / "ball" / "000000") as w:
         w.write_params({})
         w.write_mesh(np.eye(3), [[0, 1, 2]])
-        w.write_pointcloud(PointCloud(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), [0.2, 0.1, 0.3], 0.8))
+        w.write_pointcloud(
+            PointCloud(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), [0.2, 0.1, 0.3], 0.8)
+        )
         for i in range(6):
             eye = rng.normal(size=3)
             eye = eye / np.linalg.norm(eye) * rng.uniform(1.5, 2.5) + [0.2, 0.1, 0.3]
-            v = InstanceWriter.view(i, K, cv.look_at(eye, [0.2, 0.1, 0.3]), 32, 24, 1.0, 3.0, depth=False, normal=False)
+            v = InstanceWriter.view(
+                i, K, cv.look_at(eye, [0.2, 0.1, 0.3]), 32, 24, 1.0, 3.0, depth=False, normal=False
+            )
             w.write_view(v, rgba=np.full((24, 32, 4), 128, np.uint8))
         manifest["instances"]["ball/000000"] = w.finish(seed=0)
     ds.atomic_write_json(root / ds.MANIFEST, manifest)
@@ -332,7 +389,9 @@ def _nerf_source(root: Path) -> list:
 
 @pytest.mark.parametrize("up_axis", ["z", "y"])
 @pytest.mark.parametrize("which", ["transforms_train.json", "folder"])
-def test_nerf_export_lines_up_with_its_dataset(addon, tmp_path: Path, up_axis: str, which: str) -> None:
+def test_nerf_export_lines_up_with_its_dataset(
+    addon, tmp_path: Path, up_axis: str, which: str
+) -> None:
     """export world = scene_scale * (up-axis rotation @ dataset world): the importer divides the
     scale out and turns the up axis back, so each camera is the dataset's camera."""
     from datagen.exporters import export
@@ -351,7 +410,9 @@ def test_nerf_export_lines_up_with_its_dataset(addon, tmp_path: Path, up_axis: s
     for cam in cams:
         i = int(cam.name.rsplit("r_", 1)[1].split(".")[0])
         v = views[i]
-        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-6)
+        np.testing.assert_allclose(
+            np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-6
+        )
         assert_reproduces(cam, v.K, v.c2w, v.width, v.height, rng)
 
 
@@ -369,7 +430,9 @@ def _blendernerf_frame(scene, cam_obj) -> dict:
 
 
 @pytest.mark.parametrize("percentage", [33, 50])
-def test_blendernerf_fractional_size_and_scaled_camera(addon, tmp_path: Path, percentage: int) -> None:
+def test_blendernerf_fractional_size_and_scaled_camera(
+    addon, tmp_path: Path, percentage: int
+) -> None:
     """Accepted as Blender renders them: w x h = 1920 x 1080 x 33 % = 633.6 x 356.4 becomes the
     633 x 356 pixels Blender renders, with the K the renderer uses (conventions.blender_to_K, which
     test_blender_camera pins to Blender); the camera object's scale (2, 0.5, 1.5) is removed, and
@@ -403,7 +466,9 @@ def test_blendernerf_fractional_size_and_scaled_camera(addon, tmp_path: Path, pe
     np.testing.assert_allclose(np.array(cam.matrix_world), pose, atol=1e-6)
     assert (r.resolution_x, r.resolution_y, r.resolution_percentage) == (W, H, 100)
     np.testing.assert_allclose(np.array(cam["ns_K"]).reshape(3, 3), K_render, rtol=1e-9, atol=1e-9)
-    assert any("camera-object scale" in w and "2, 0.5, 1.5" in w for w in res.warnings), res.warnings
+    assert any("camera-object scale" in w and "2, 0.5, 1.5" in w for w in res.warnings), (
+        res.warnings
+    )
     fractional = [w for w in res.warnings if "not a whole number of pixels" in w]
     if percentage == 33:
         assert (W, H) == (633, 356) and len(fractional) == 1 and "633.6 x 356.4" in fractional[0]

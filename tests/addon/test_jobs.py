@@ -25,7 +25,9 @@ _TREE = "ns_source_tree"  # the repository root as a package, like bl_ext.<repo>
 def _from_tree(module: str) -> types.ModuleType:
     if _TREE not in sys.modules:
         pkg = types.ModuleType(_TREE)
-        pkg.__path__ = [str(ROOT)]  # only a search path: the root __init__ (registration) never runs
+        pkg.__path__ = [
+            str(ROOT)
+        ]  # only a search path: the root __init__ (registration) never runs
         sys.modules[_TREE] = pkg
     return importlib.import_module(f"{_TREE}.{module}")
 
@@ -41,10 +43,20 @@ progress = _from_tree("datagen.progress")
         ("NS_PROGRESS 0 2 render", 0, 2, "render"),
         ("NS_PROGRESS 5 ? training", 5, None, "training"),
         ("NS_PROGRESS 1.5 4", 1.5, 4, ""),
-        ("[worker 2] NS_PROGRESS 7 8 chair/000007 complete, 3.1 views/s", 7, 8, "chair/000007 complete, 3.1 views/s"),
+        (
+            "[worker 2] NS_PROGRESS 7 8 chair/000007 complete, 3.1 views/s",
+            7,
+            8,
+            "chair/000007 complete, 3.1 views/s",
+        ),
         ("render:  45%|####5     | 9/20 [00:01<00:02,  8.10it/s]", 9, 20, "render"),
         (" 10%|#         | 1/10 [00:00<?, ?it/s]", 1, 10, ""),
-        ("epoch 3: 100%|##########| 1.20k/1.20k [01:02<00:00, 19.3it/s, loss=0.1]", 1200, 1200, "epoch 3"),
+        (
+            "epoch 3: 100%|##########| 1.20k/1.20k [01:02<00:00, 19.3it/s, loss=0.1]",
+            1200,
+            1200,
+            "epoch 3",
+        ),
     ],
 )
 def test_parse_progress(line: str, done: float, total: float | None, message: str) -> None:
@@ -55,7 +67,14 @@ def test_parse_progress(line: str, done: float, total: float | None, message: st
 
 @pytest.mark.parametrize(
     "line",
-    ["", "Fra:1 Mem:12.3M | Rendering 5/16 samples", "loss 0.5 at 3/10", "NS_PROGRESS oops", "100% done", "NS_PROGRESSIVE 1 2"],
+    [
+        "",
+        "Fra:1 Mem:12.3M | Rendering 5/16 samples",
+        "loss 0.5 at 3/10",
+        "NS_PROGRESS oops",
+        "100% done",
+        "NS_PROGRESSIVE 1 2",
+    ],
 )
 def test_parse_progress_ignores_other_output(line: str) -> None:
     assert jobs.parse_progress(line) is None
@@ -68,10 +87,13 @@ def test_progress_line_round_trips() -> None:
     assert jobs.parse_progress(jobs.progress_line(1, None)) == jobs.Progress(1, None, "")
     assert jobs.parse_error("NS_ERROR checkpoint: not found") == "checkpoint: not found"
     assert jobs.parse_error("NS_ERRORS") is None
-    assert jobs.parse_error("error: /d/chair/0/points.npz: file is missing") == "/d/chair/0/points.npz: file is missing"
-    assert jobs.parse_error("python -m datagen render: error: argument --classes: unknown class 'x'") == (
-        "argument --classes: unknown class 'x'"
+    assert (
+        jobs.parse_error("error: /d/chair/0/points.npz: file is missing")
+        == "/d/chair/0/points.npz: file is missing"
     )
+    assert jobs.parse_error(
+        "python -m datagen render: error: argument --classes: unknown class 'x'"
+    ) == ("argument --classes: unknown class 'x'")
     assert jobs.parse_error("no errors here: all good") is None
 
 
@@ -79,7 +101,11 @@ def test_the_protocol_is_datagens() -> None:
     # One implementation: the add-on's names are datagen.progress's objects.
     assert jobs.Progress is progress.Progress and jobs.parse_progress is progress.parse_progress
     assert jobs.parse_error is progress.parse_error and jobs.progress_line is progress.progress_line
-    assert (jobs.PROGRESS_TAG, jobs.ERROR_TAG, jobs.PROTOCOL_ENV) == ("NS_PROGRESS", "NS_ERROR", "NS_PROGRESS_PROTOCOL")
+    assert (jobs.PROGRESS_TAG, jobs.ERROR_TAG, jobs.PROTOCOL_ENV) == (
+        "NS_PROGRESS",
+        "NS_ERROR",
+        "NS_PROGRESS_PROTOCOL",
+    )
     assert issubclass(jobs.Waiting, jobs.Progress)
 
 
@@ -120,7 +146,10 @@ def test_process_job_finishes_with_progress(tmp_path: Path) -> None:
 
 
 def test_process_job_failure_carries_the_error(tmp_path: Path) -> None:
-    cmd = _script(tmp_path, 'print("NS_ERROR /data/x.ckpt: not a checkpoint", flush=True); raise SystemExit(3)')
+    cmd = _script(
+        tmp_path,
+        'print("NS_ERROR /data/x.ckpt: not a checkpoint", flush=True); raise SystemExit(3)',
+    )
     job = jobs.ProcessJob(cmd, tmp_path / "b.log", env=jobs.child_env())
     assert job.wait(timeout=30) == jobs.FAILED
     assert job.returncode == 3
@@ -128,19 +157,26 @@ def test_process_job_failure_carries_the_error(tmp_path: Path) -> None:
 
 
 def test_an_ns_error_line_wins_over_later_error_like_output(tmp_path: Path) -> None:
-    cmd = _script(tmp_path, """
+    cmd = _script(
+        tmp_path,
+        """
         import sys
         print("NS_ERROR the real problem", flush=True)
         print("error: a later, less exact line", file=sys.stderr, flush=True)
         raise SystemExit(1)
-    """)
+    """,
+    )
     job = jobs.ProcessJob(cmd, tmp_path / "e.log", env=jobs.child_env())
     assert job.wait(timeout=30) == jobs.FAILED
     assert job.message == "failed: exit code 1: the real problem"
 
 
 def _datagen_env() -> dict[str, str]:
-    base = {k: v for k, v in os.environ.items() if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")}
+    base = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")
+    }
     return jobs.child_env([ROOT], base=base)  # sets NS_PROGRESS_PROTOCOL, as for every add-on job
 
 
@@ -150,8 +186,16 @@ def test_a_datagen_error_reaches_the_job_through_its_ns_error_line(tmp_path: Pat
     folder = tmp_path / "mine"
     folder.mkdir()
     (folder / "notes.txt").write_text("not a dataset")
-    cmd = jobs.datagen_render_command([sys.executable, "-m", "datagen"], out=folder, classes=["chair"],
-                                      instances=1, views=2, resolution=32, seed=0, samples=4)
+    cmd = jobs.datagen_render_command(
+        [sys.executable, "-m", "datagen"],
+        out=folder,
+        classes=["chair"],
+        instances=1,
+        views=2,
+        resolution=32,
+        seed=0,
+        samples=4,
+    )
     log = tmp_path / "render.log"
     job = jobs.ProcessJob(cmd, log, env=_datagen_env(), cwd=ROOT)
     assert job.wait(timeout=120) == jobs.FAILED
@@ -159,16 +203,29 @@ def test_a_datagen_error_reaches_the_job_through_its_ns_error_line(tmp_path: Pat
     tagged = [line for line in log.read_text().splitlines() if line.startswith("NS_ERROR ")]
     assert len(tagged) == 1, log.read_text()
     reason = progress.parse_error_tag(tagged[0])
-    assert reason.startswith(f"{folder}: not empty and not a datagen dataset") and "notes.txt" in reason
+    assert (
+        reason.startswith(f"{folder}: not empty and not a datagen dataset")
+        and "notes.txt" in reason
+    )
     assert job.message == f"failed: exit code 1: {reason}"
     assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]  # nothing written
 
     # A usage error too (exit status 2): argparse's message, on the NS_ERROR line.
-    bad = jobs.datagen_render_command([sys.executable, "-m", "datagen"], out=tmp_path / "new", classes=["teapot"],
-                                      instances=1, views=2, resolution=32, seed=0)
+    bad = jobs.datagen_render_command(
+        [sys.executable, "-m", "datagen"],
+        out=tmp_path / "new",
+        classes=["teapot"],
+        instances=1,
+        views=2,
+        resolution=32,
+        seed=0,
+    )
     job = jobs.ProcessJob(bad, tmp_path / "usage.log", env=_datagen_env(), cwd=ROOT)
     assert job.wait(timeout=120) == jobs.FAILED and job.returncode == 2
-    assert "NS_ERROR argument --classes: unknown class 'teapot'" in (tmp_path / "usage.log").read_text()
+    assert (
+        "NS_ERROR argument --classes: unknown class 'teapot'"
+        in (tmp_path / "usage.log").read_text()
+    )
     assert job.message.startswith("failed: exit code 2: argument --classes: unknown class 'teapot'")
 
 
@@ -255,13 +312,22 @@ def test_step_job_failure_is_a_state_not_an_exception() -> None:
 
 def test_commands() -> None:
     cmd = jobs.datagen_render_command(
-        ["py", "-m", "datagen"], out="/o", classes=["chair", "mug"], instances=2, views=3, resolution=32, seed=5, samples=4
+        ["py", "-m", "datagen"],
+        out="/o",
+        classes=["chair", "mug"],
+        instances=2,
+        views=3,
+        resolution=32,
+        seed=5,
+        samples=4,
     )
     assert cmd == [
         "py", "-m", "datagen", "render", "--out", "/o", "--classes", "chair,mug", "--instances", "2",
         "--views", "3", "--resolution", "32", "--seed", "5", "--samples", "4",
     ]  # fmt: skip
-    cmd = jobs.core_reconstruct_command("py", checkpoint="c.pt", dataset="/d", instance="chair/000000", out="/b")
+    cmd = jobs.core_reconstruct_command(
+        "py", checkpoint="c.pt", dataset="/d", instance="chair/000000", out="/b"
+    )
     assert cmd == [
         "py", "-m", "core", "reconstruct", "--checkpoint", "c.pt", "--dataset", "/d", "--instance", "chair/000000",
         "--out", "/b", "--progress-lines",
@@ -280,16 +346,31 @@ def test_commands_parse_with_the_real_clis() -> None:
     """Contract: the command lines the add-on builds are accepted by datagen's and core's own
     argument parsers (nothing runs)."""
     import datagen.cli as datagen_cli
+
     cmd = jobs.datagen_render_command(
-        ["py", "-m", "datagen"], out="/o", classes=["chair"], instances=2, views=3, resolution=32, seed=5, samples=4
+        ["py", "-m", "datagen"],
+        out="/o",
+        classes=["chair"],
+        instances=2,
+        views=3,
+        resolution=32,
+        seed=5,
+        samples=4,
     )
     ns = datagen_cli.build_parser().parse_args(cmd[3:])
     assert (ns.command, ns.out_option, ns.classes, ns.instances, ns.views, ns.resolution, ns.seed, ns.samples) == (
         "render", Path("/o"), "chair", 2, 3, 32, 5, 4,
     )  # fmt: skip
     import core.cli as core_cli
+
     cmd = jobs.core_reconstruct_command(
-        "py", checkpoint="c.pt", dataset="/d", instance="chair/000001", out="/b", method="onet", device="cpu"
+        "py",
+        checkpoint="c.pt",
+        dataset="/d",
+        instance="chair/000001",
+        out="/b",
+        method="onet",
+        device="cpu",
     )
     ns = core_cli.build_parser(None).parse_args(cmd[3:])
     assert (ns.command, ns.checkpoint, ns.dataset, ns.instance, ns.out, ns.method, ns.device, ns.progress_lines) == (

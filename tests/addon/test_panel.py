@@ -60,7 +60,12 @@ def test_panels_draw(addon) -> None:
     for name in ("NS_PT_main", "NS_PT_import", "NS_PT_dataset", "NS_PT_reconstruct"):
         assert _draw(getattr(bpy.types, name))
     ops = [x[1] for x in _draw(bpy.types.NS_PT_import) if x[0] == "operator"]
-    assert ops == ["ns.import_bundle", "ns.import_dataset_instance", "ns.import_nerf", "ns.import_srn"]
+    assert ops == [
+        "ns.import_bundle",
+        "ns.import_dataset_instance",
+        "ns.import_nerf",
+        "ns.import_srn",
+    ]
     bpy.context.scene.neural_scenes.rc_source = "SELECTION"
     props = [x[1] for x in _draw(bpy.types.NS_PT_reconstruct) if x[0] == "prop"]
     assert "rc_selection_views" in props and "rc_instance" not in props
@@ -88,8 +93,22 @@ def test_job_box_shows_progress_and_cancel(addon, tmp_path) -> None:
 def test_preferences_draw(addon) -> None:
     prefs = bpy.context.preferences.addons["bl_ext.user_default.neural_scenes"].preferences
     log: list = []
-    type(prefs).draw(SimpleNamespace(layout=Layout(log), **{k: getattr(prefs, k) for k in ("python_path", "core_python_path", "project_root", "log_dir")}), bpy.context)
-    assert [x[1] for x in log if x[0] == "prop"] == ["python_path", "core_python_path", "project_root", "log_dir"]
+    type(prefs).draw(
+        SimpleNamespace(
+            layout=Layout(log),
+            **{
+                k: getattr(prefs, k)
+                for k in ("python_path", "core_python_path", "project_root", "log_dir")
+            },
+        ),
+        bpy.context,
+    )
+    assert [x[1] for x in log if x[0] == "prop"] == [
+        "python_path",
+        "core_python_path",
+        "project_root",
+        "log_dir",
+    ]
 
 
 def test_interpreter_resolution(addon) -> None:
@@ -101,9 +120,15 @@ def test_interpreter_resolution(addon) -> None:
     assert prefs.running_as_bpy_module()
     assert prefs.datagen_launcher(P()) == [sys.executable, "-m", "datagen"]
     assert prefs.core_python(P()) == sys.executable
-    assert prefs.datagen_launcher(P(python_path="/envs/bpy/bin/python")) == ["/envs/bpy/bin/python", "-m", "datagen"]
+    assert prefs.datagen_launcher(P(python_path="/envs/bpy/bin/python")) == [
+        "/envs/bpy/bin/python",
+        "-m",
+        "datagen",
+    ]
     assert prefs.core_python(P(python_path="/envs/bpy/bin/python")) == "/envs/bpy/bin/python"
-    assert prefs.core_python(P(python_path="/a/python", core_python_path="/b/python")) == "/b/python"
+    assert (
+        prefs.core_python(P(python_path="/a/python", core_python_path="/b/python")) == "/b/python"
+    )
     # a Blender binary as the datagen 'Python': datagen's entry script inside it; core needs its own
     launcher = prefs.datagen_launcher(P(python_path="/opt/blender-4.5/blender"))
     assert launcher[0] == "/opt/blender-4.5/blender" and launcher[-1] == "--"

@@ -26,7 +26,14 @@ def test_render_train_reconstruct_import(addon, addon_prefs, helpers, tmp_path: 
     addon_prefs.core_python_path = helpers.torch_python()
     ds_dir = tmp_path / "ds"
     assert bpy.ops.ns.render_dataset(
-        out=str(ds_dir), classes="chair", instances=1, views=2, resolution=32, samples=1, mode="WAIT", timeout=80
+        out=str(ds_dir),
+        classes="chair",
+        instances=1,
+        views=2,
+        resolution=32,
+        samples=1,
+        mode="WAIT",
+        timeout=80,
     ) == {"FINISHED"}
     (iid,) = Dataset(ds_dir).instance_ids()
 
@@ -48,8 +55,17 @@ def test_render_train_reconstruct_import(addon, addon_prefs, helpers, tmp_path: 
     assert len(cams) == len(views) == 2
     inst = Dataset(ds_dir).instance(iid)
     for cam, v, src in zip(cams, views, inst.views(), strict=True):
-        np.testing.assert_allclose(np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5)
+        np.testing.assert_allclose(
+            np.array(cam.matrix_world), cv.c2w_to_matrix_world(v.c2w), atol=1e-5
+        )
         # core's bundle lists no image paths; the add-on found the source instance's
-        assert Path(cam.data.background_images[0].image.filepath).resolve() == inst.path(src.rgb).resolve()
-    log = Path(next(it for it in bpy.context.window_manager.neural_scenes_jobs if it.slot == "reconstruct").log_path)
+        assert (
+            Path(cam.data.background_images[0].image.filepath).resolve()
+            == inst.path(src.rgb).resolve()
+        )
+    log = Path(
+        next(
+            it for it in bpy.context.window_manager.neural_scenes_jobs if it.slot == "reconstruct"
+        ).log_path
+    )
     assert "NS_PROGRESS 1 1 reconstructed" in log.read_text()

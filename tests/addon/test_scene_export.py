@@ -27,7 +27,12 @@ def _two_bundles(helpers, tmp_path: Path) -> list[Path]:
 
 
 def _picture_checks(
-    png: Path, size: tuple[int, int], *, mesh: bool = True, labels: bool = True, ground_truth: bool = False
+    png: Path,
+    size: tuple[int, int],
+    *,
+    mesh: bool = True,
+    labels: bool = True,
+    ground_truth: bool = False,
 ) -> None:
     """Orange frusta always; blue reconstruction pixels iff ``mesh``; grey label pixels (the row
     layout) and a good share of grey ground-truth pixels when asked for."""
@@ -36,9 +41,13 @@ def _picture_checks(
     im = np.asarray(Image.open(png).convert("RGB")).astype(int)
     assert im.shape == (size[1], size[0], 3)
     bg = np.median(im.reshape(-1, 3), axis=0)
-    assert (np.abs(im - bg).sum(axis=-1) > 30).mean() > 0.02, "the picture shows nothing but background"
+    assert (np.abs(im - bg).sum(axis=-1) > 30).mean() > 0.02, (
+        "the picture shows nothing but background"
+    )
     r, g, b = im[..., 0], im[..., 1], im[..., 2]
-    assert ((r > 100) & (r > g + 25) & (g > b + 25)).sum() > 10, "no orange frustum pixels"  # FRUSTUM_COLOR
+    assert ((r > 100) & (r > g + 25) & (g > b + 25)).sum() > 10, (
+        "no orange frustum pixels"
+    )  # FRUSTUM_COLOR
     blue = (b > 90) & (b > r + 40) & (b > g + 10)
     assert (blue.sum() > 10) == mesh, "blue reconstruction pixels"  # MESH_COLOR
     grey = (r > 100) & (np.abs(r - g) < 15) & (np.abs(g - b) < 20)
@@ -52,7 +61,10 @@ def test_export_scene_in_process(addon, helpers, tmp_path: Path) -> None:
     scene_export = importlib.import_module(f"{addon.__name__}.scene_export")
     bundles = _two_bundles(helpers, tmp_path)
     info = scene_export.export_scene(
-        bundles, blend_path=tmp_path / "out" / "scene.blend", png_path=tmp_path / "out" / "scene.png", resolution=(160, 120)
+        bundles,
+        blend_path=tmp_path / "out" / "scene.blend",
+        png_path=tmp_path / "out" / "scene.png",
+        resolution=(160, 120),
     )
     assert info["cameras"] == 7 and info["meshes"] == 2
     _picture_checks(tmp_path / "out" / "scene.png", (160, 120))
@@ -61,8 +73,14 @@ def test_export_scene_in_process(addon, helpers, tmp_path: Path) -> None:
     assert len(cams) == 7 + 1  # the views and the overview camera
     assert bpy.context.scene.camera.name == "ns overview camera"
     # the .blend keeps the views' resolution, so looking through an imported camera is exact
-    assert (bpy.context.scene.render.resolution_x, bpy.context.scene.render.resolution_y) == (40, 30)
-    assert {c.name for c in bpy.context.scene.collection.children} >= {"onet chair/000000", "sap chair/000000"}
+    assert (bpy.context.scene.render.resolution_x, bpy.context.scene.render.resolution_y) == (
+        40,
+        30,
+    )
+    assert {c.name for c in bpy.context.scene.collection.children} >= {
+        "onet chair/000000",
+        "sap chair/000000",
+    }
 
 
 @pytest.mark.parametrize("how", ["tree", "zip"])
@@ -75,7 +93,17 @@ def test_export_scene_command_line(helpers, extension_zip: Path, tmp_path: Path,
     if how == "zip":
         cmd += ["--zip", str(extension_zip)]
         flags = ["--layout", "stack", "--no-ground-truth"]
-    cmd += ["export-scene", *map(str, bundles), "--blend", str(out / "s.blend"), "--png", str(out / "s.png"), "--resolution", "160x120", *flags]
+    cmd += [
+        "export-scene",
+        *map(str, bundles),
+        "--blend",
+        str(out / "s.blend"),
+        "--png",
+        str(out / "s.png"),
+        "--resolution",
+        "160x120",
+        *flags,
+    ]
     env = dict(os.environ)
     env["BLENDER_USER_RESOURCES"] = str(tmp_path / "user")  # never the real user's config
     env.pop("PYTHONPATH", None)  # the command must work on its own
@@ -95,7 +123,9 @@ def test_export_scene_command_line(helpers, extension_zip: Path, tmp_path: Path,
 def test_export_scene_operator(addon, helpers, tmp_path: Path) -> None:
     bundles = _two_bundles(helpers, tmp_path)
     png = tmp_path / "op.png"
-    r = bpy.ops.ns.export_scene(bundles=";".join(map(str, bundles)), png_path=str(png), width=160, height=120)
+    r = bpy.ops.ns.export_scene(
+        bundles=";".join(map(str, bundles)), png_path=str(png), width=160, height=120
+    )
     assert r == {"FINISHED"}
     _picture_checks(png, (160, 120))
     assert len([o for o in bpy.data.objects if o.type == "CAMERA"]) == 8
@@ -128,7 +158,9 @@ def _world_points(obj) -> np.ndarray:
     return p @ M[:3, :3].T + M[:3, 3]
 
 
-def _with_ground_truth(helpers, tmp_path: Path, bundle: Path, *, loc=(0.2, -0.1, 0.3), scale=0.9) -> np.ndarray:
+def _with_ground_truth(
+    helpers, tmp_path: Path, bundle: Path, *, loc=(0.2, -0.1, 0.3), scale=0.9
+) -> np.ndarray:
     """A source dataset instance for ``bundle`` (its bundle.json ``source`` points at it): an
     asymmetric box in the canonical frame, placed with ``loc``/``scale``. Returns the mesh file's
     vertices."""
@@ -140,7 +172,9 @@ def _with_ground_truth(helpers, tmp_path: Path, bundle: Path, *, loc=(0.2, -0.1,
     box = trimesh.creation.box(extents=(0.8, 0.5, 0.3))
     verts = np.asarray(box.vertices) + np.array([0.05, 0.0, 0.02])
     helpers.write_mesh(inst / "mesh.ply", verts, np.asarray(box.faces))
-    np.savez(inst / "points.npz", points=np.zeros((1, 3)), loc=np.asarray(loc), scale=np.asarray(scale))
+    np.savez(
+        inst / "points.npz", points=np.zeros((1, 3)), loc=np.asarray(loc), scale=np.asarray(scale)
+    )
     write_cameras(inst / "cameras.json", helpers.random_views(np.random.default_rng(5), 2, 40, 30))
     doc = json.loads((bundle / "bundle.json").read_text())
     doc["source"] = {"dataset": str(tmp_path / "ds"), "instance": f"chair/{bundle.name}"}
@@ -148,12 +182,16 @@ def _with_ground_truth(helpers, tmp_path: Path, bundle: Path, *, loc=(0.2, -0.1,
     return verts
 
 
-def test_row_layout_keeps_cameras_exact_and_separates_bundles(addon, helpers, tmp_path: Path) -> None:
+def test_row_layout_keeps_cameras_exact_and_separates_bundles(
+    addon, helpers, tmp_path: Path
+) -> None:
     from datagen import conventions as cv
     from datagen.dataset import read_cameras
 
     scene_export = _module(addon)
-    third = helpers.make_bundle(tmp_path / "c", helpers.random_views(np.random.default_rng(3), 3, 40, 30))
+    third = helpers.make_bundle(
+        tmp_path / "c", helpers.random_views(np.random.default_rng(3), 3, 40, 30)
+    )
     bundles = [*_two_bundles(helpers, tmp_path), third]
     info = scene_export.export_scene(bundles, layout="row", ground_truth=False)
     assert info["layout"] == "row" and len(info["offsets"]) == 3
@@ -169,7 +207,9 @@ def test_row_layout_keeps_cameras_exact_and_separates_bundles(addon, helpers, tm
         assert all(o.parent == place for o in objs if o is not place)
         assert np.allclose(np.array(place.matrix_world)[:3, :3], np.eye(3))
         M = np.array(mesh.matrix_world)
-        assert np.allclose(M[:3, :3], np.eye(3)) and np.allclose(M[:3, 3], info["offsets"][len(extents)], atol=1e-6)
+        assert np.allclose(M[:3, :3], np.eye(3)) and np.allclose(
+            M[:3, 3], info["offsets"][len(extents)], atol=1e-6
+        )
         cams = sorted((o for o in objs if o.type == "CAMERA"), key=lambda o: o.name)
         views = read_cameras(b / "cameras.json")
         assert len(cams) == len(views)
@@ -179,8 +219,15 @@ def test_row_layout_keeps_cameras_exact_and_separates_bundles(addon, helpers, tm
             assert np.allclose(rel, cv.c2w_to_matrix_world(v.c2w), atol=1e-5)
             bc = cv.K_to_blender(v.K, v.width, v.height)  # K: the camera data as imported
             d = cam.data
-            assert (d.sensor_fit, d.lens, d.sensor_width) == (bc.sensor_fit, pytest.approx(bc.lens), pytest.approx(bc.sensor_width))
-            assert (d.shift_x, d.shift_y) == (pytest.approx(bc.shift_x, abs=1e-6), pytest.approx(bc.shift_y, abs=1e-6))
+            assert (d.sensor_fit, d.lens, d.sensor_width) == (
+                bc.sensor_fit,
+                pytest.approx(bc.lens),
+                pytest.approx(bc.sensor_width),
+            )
+            assert (d.shift_x, d.shift_y) == (
+                pytest.approx(bc.shift_x, abs=1e-6),
+                pytest.approx(bc.shift_y, abs=1e-6),
+            )
             assert np.allclose(np.asarray(cam["ns_K"]).reshape(3, 3), v.K)
         drawn = [o for o in objs if o.name.startswith(name + " frusta")]
         assert len(drawn) == 1 and len(drawn[0].data.vertices) == 5 * len(views)
@@ -191,18 +238,24 @@ def test_row_layout_keeps_cameras_exact_and_separates_bundles(addon, helpers, tm
         assert hi < lo
 
 
-def test_ground_truth_lands_at_its_loc_scale_above_the_reconstruction(addon, helpers, tmp_path: Path) -> None:
+def test_ground_truth_lands_at_its_loc_scale_above_the_reconstruction(
+    addon, helpers, tmp_path: Path
+) -> None:
     scene_export = _module(addon)
     a, b = _two_bundles(helpers, tmp_path)
     verts = _with_ground_truth(helpers, tmp_path, a, loc=(0.2, -0.1, 0.3), scale=0.9)
     png = tmp_path / "gt.png"
     info = scene_export.export_scene([a, b], png_path=png, resolution=(192, 108))
     assert info["ground_truth"] == ["ground truth chair/a"]
-    assert len(info["warnings"]) == 1 and "ground truth not found" in info["warnings"][0]  # b has none
+    assert (
+        len(info["warnings"]) == 1 and "ground truth not found" in info["warnings"][0]
+    )  # b has none
     gcoll = bpy.data.collections["ground truth chair/a"]
     (gt,) = [o for o in gcoll.objects if o.type == "MESH"]
     (gplace,) = [o for o in gcoll.objects if o.type == "EMPTY"]
-    assert [o.type for o in gcoll.objects if o.type == "CAMERA"] == []  # the bundle brings the cameras
+    assert [
+        o.type for o in gcoll.objects if o.type == "CAMERA"
+    ] == []  # the bundle brings the cameras
     T = np.array(gplace.matrix_world)
     assert np.allclose(T[:3, :3], np.eye(3))
     offset = T[:3, 3]
@@ -213,24 +266,38 @@ def test_ground_truth_lands_at_its_loc_scale_above_the_reconstruction(addon, hel
     # it hangs under the reconstruction's Empty, one row up: same column, above the mesh
     place = bpy.data.objects[f"{info['collections'][0]} place"]
     assert gplace.parent == place
-    recon = next(o for o in bpy.data.collections[info["collections"][0]].objects if o.type == "MESH")
+    recon = next(
+        o for o in bpy.data.collections[info["collections"][0]].objects if o.type == "MESH"
+    )
     rp = _world_points(recon)
     assert np.allclose(offset[:2], info["offsets"][0][:2], atol=1e-6)
     assert got[:, 2].min() > rp[:, 2].max()
     assert tuple(gt.color) != tuple(recon.color)
     labels = [o.name for o in bpy.data.objects if o.type == "FONT"]
-    assert sorted(labels) == sorted([f"{info['collections'][0]} label", f"{info['collections'][1]} label", "ground truth chair/a label"])
+    assert sorted(labels) == sorted(
+        [
+            f"{info['collections'][0]} label",
+            f"{info['collections'][1]} label",
+            "ground truth chair/a label",
+        ]
+    )
     _picture_checks(png, (192, 108), ground_truth=True)
 
 
 def test_empty_reconstruction_still_makes_a_picture(addon, helpers, tmp_path: Path) -> None:
     scene_export = _module(addon)
-    b = helpers.make_bundle(tmp_path / "e", helpers.random_views(np.random.default_rng(2), 5, 40, 30))
+    b = helpers.make_bundle(
+        tmp_path / "e", helpers.random_views(np.random.default_rng(2), 5, 40, 30)
+    )
     helpers.write_mesh(b / "mesh.ply", np.zeros((0, 3)), np.zeros((0, 3), dtype=int))
     _with_ground_truth(helpers, tmp_path, b)
     png = tmp_path / "empty.png"
     info = scene_export.export_scene([b], png_path=png, resolution=(160, 120))
-    assert info["meshes"] == 0 and info["cameras"] == 5 and info["ground_truth"] == ["ground truth chair/e"]
+    assert (
+        info["meshes"] == 0
+        and info["cameras"] == 5
+        and info["ground_truth"] == ["ground truth chair/e"]
+    )
     assert any("empty" in w for w in info["warnings"])
     assert "(empty)" in bpy.data.objects[f"{info['collections'][0]} label"].data.body
     _picture_checks(png, (160, 120), mesh=False, ground_truth=True)
@@ -240,14 +307,18 @@ def test_fit_view_frames_every_point_tightly(addon) -> None:
     from datagen import conventions as cv
 
     scene_export = _module(addon)
-    pts = np.random.default_rng(4).uniform(-1, 1, (200, 3)) * np.array([4.0, 0.5, 1.0]) + np.array([3.0, 0.2, 0.5])
+    pts = np.random.default_rng(4).uniform(-1, 1, (200, 3)) * np.array([4.0, 0.5, 1.0]) + np.array(
+        [3.0, 0.2, 0.5]
+    )
     W, H = 320, 180
     c2w, _, (near, far) = scene_export.fit_view(pts, scene_export.ROW_VIEW, 35.0, W / H, margin=1.0)
     uv, z = cv.project(pts, cv.K_from_fov(35.0, W, H), c2w)
     assert (z > 0).all() and near == pytest.approx(z.min()) and far == pytest.approx(z.max())
     assert (uv >= -1e-6).all() and (uv[:, 0] <= W + 1e-6).all() and (uv[:, 1] <= H + 1e-6).all()
     # tight and (about) centred: the binding axis (here the width) is filled edge to edge
-    assert uv[:, 0].min() == pytest.approx(0, abs=1e-3) and uv[:, 0].max() == pytest.approx(W, abs=1e-3)
+    assert uv[:, 0].min() == pytest.approx(0, abs=1e-3) and uv[:, 0].max() == pytest.approx(
+        W, abs=1e-3
+    )
     assert uv[:, 1].min() == pytest.approx(H - uv[:, 1].max(), abs=0.01 * H)
 
 

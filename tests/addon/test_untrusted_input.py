@@ -88,7 +88,12 @@ def write_nerf(path: Path, frames: list[dict], **top) -> Path:
 
 
 def frame(file_path: str | None = None, **kw) -> dict:
-    d = {"transform_matrix": cv.c2w_to_matrix_world(cv.look_at(np.array([0.0, -3, 1]), np.zeros(3))).tolist(), **kw}
+    d = {
+        "transform_matrix": cv.c2w_to_matrix_world(
+            cv.look_at(np.array([0.0, -3, 1]), np.zeros(3))
+        ).tolist(),
+        **kw,
+    }
     if file_path is not None:
         d["file_path"] = file_path
     return d
@@ -114,13 +119,33 @@ def _escape_cases() -> list[tuple[str, str, str]]:
     inside = r"must be a relative path inside"
     outside = r"resolves to .*, outside"
     return [
-        ("dotdot-passwd-images-off", "NONE", r"frames\[1\]\.file_path '\.\./\.\./\.\./\.\./etc/passwd' " + inside),
-        ("dotdot-passwd-background", "BACKGROUND", r"frames\[1\]\.file_path '\.\./\.\./\.\./\.\./etc/passwd' " + inside),
-        ("dotdot-valid-png-plane", "PLANE", r"frames\[1\]\.file_path '\.\./outside/secret\.png' " + inside),
+        (
+            "dotdot-passwd-images-off",
+            "NONE",
+            r"frames\[1\]\.file_path '\.\./\.\./\.\./\.\./etc/passwd' " + inside,
+        ),
+        (
+            "dotdot-passwd-background",
+            "BACKGROUND",
+            r"frames\[1\]\.file_path '\.\./\.\./\.\./\.\./etc/passwd' " + inside,
+        ),
+        (
+            "dotdot-valid-png-plane",
+            "PLANE",
+            r"frames\[1\]\.file_path '\.\./outside/secret\.png' " + inside,
+        ),
         ("absolute-png", "PLANE", r"frames\[1\]\.file_path '/.*secret\.png' " + inside),
         ("symlinked-file", "PLANE", r"frames\[1\]\.file_path 'images/r_1\.png' " + outside),
-        ("symlinked-folder-images-off", "NONE", r"frames\[1\]\.file_path 'linked/secret\.png' " + outside),
-        ("symlink-without-extension", "BACKGROUND", r"frames\[1\]\.file_path '\./r_1\.png' " + outside),
+        (
+            "symlinked-folder-images-off",
+            "NONE",
+            r"frames\[1\]\.file_path 'linked/secret\.png' " + outside,
+        ),
+        (
+            "symlink-without-extension",
+            "BACKGROUND",
+            r"frames\[1\]\.file_path '\./r_1\.png' " + outside,
+        ),
         ("ply-dotdot", "NONE", r"ply_file_path '\.\./outside/cloud\.ply' " + inside),
         ("ply-symlink", "NONE", r"ply_file_path 'cloud\.ply' " + outside),
     ]
@@ -155,7 +180,9 @@ def _set_up_escape(case: str, w: dict[str, Path]) -> Path:
     return write_nerf(scene / "transforms.json", frames, **top)
 
 
-@pytest.mark.parametrize(("case", "images", "message"), _escape_cases(), ids=[c[0] for c in _escape_cases()])
+@pytest.mark.parametrize(
+    ("case", "images", "message"), _escape_cases(), ids=[c[0] for c in _escape_cases()]
+)
 def test_nerf_paths_outside_the_folder_are_refused(
     case: str, images: str, message: str, user_scene, nerf_world, helpers
 ) -> None:
@@ -163,7 +190,9 @@ def test_nerf_paths_outside_the_folder_are_refused(
     files = tree(nerf_world["root"])
     refused("import_nerf", r"transforms\.json: " + message, filepath=str(path), images=images)
     assert helpers.scene_fingerprint() == user_scene  # no camera "passwd", no image, no collection
-    assert not any(Path(bpy.path.abspath(i.filepath)).name in ("secret.png", "passwd") for i in bpy.data.images)
+    assert not any(
+        Path(bpy.path.abspath(i.filepath)).name in ("secret.png", "passwd") for i in bpy.data.images
+    )
     assert tree(nerf_world["root"]) == files
 
 
@@ -171,8 +200,13 @@ def test_nerf_file_root_option_widens_the_root(addon, nerf_world, tmp_path_facto
     """A user-chosen root admits ``..`` and absolute paths under it (operator property and
     function argument); symlinks and paths leaving that root are still refused."""
     scene = nerf_world["scene"]
-    path = write_nerf(scene / "transforms.json", [frame("r_ok.png"), frame("../outside/secret.png"), frame(str(nerf_world["secret"]))])
-    r = bpy.ops.ns.import_nerf(filepath=str(path), images="PLANE", file_root=str(nerf_world["root"]))
+    path = write_nerf(
+        scene / "transforms.json",
+        [frame("r_ok.png"), frame("../outside/secret.png"), frame(str(nerf_world["secret"]))],
+    )
+    r = bpy.ops.ns.import_nerf(
+        filepath=str(path), images="PLANE", file_root=str(nerf_world["root"])
+    )
     assert r == {"FINISHED"}
     loaded = {Path(bpy.path.abspath(i.filepath)).resolve() for i in bpy.data.images if i.filepath}
     assert nerf_world["secret"].resolve() in loaded
@@ -182,13 +216,21 @@ def test_nerf_file_root_option_widens_the_root(addon, nerf_world, tmp_path_facto
     far = tmp_path_factory.mktemp("far")
     (scene / "far.png").symlink_to(far / "x.png")
     for file_path, message in (
-        ("far.png", r"frames\[0\]\.file_path 'far\.png' resolves to .*x\.png, outside the chosen file root"),
-        ("../../elsewhere/x.png", r"frames\[0\]\.file_path '\.\./\.\./elsewhere/x\.png' names .*, outside the chosen file root"),
+        (
+            "far.png",
+            r"frames\[0\]\.file_path 'far\.png' resolves to .*x\.png, outside the chosen file root",
+        ),
+        (
+            "../../elsewhere/x.png",
+            r"frames\[0\]\.file_path '\.\./\.\./elsewhere/x\.png' names .*, outside the chosen file root",
+        ),
     ):
         p = write_nerf(scene / "t2.json", [frame(file_path)])
         before = len(bpy.data.objects)
         with pytest.raises(importers.InputError, match=r"t2\.json: " + message):
-            importers.import_nerf_transforms(p, bpy.context, importers.ImportOptions(file_root=str(nerf_world["root"])))
+            importers.import_nerf_transforms(
+                p, bpy.context, importers.ImportOptions(file_root=str(nerf_world["root"]))
+            )
         assert len(bpy.data.objects) == before
 
 
@@ -202,7 +244,9 @@ def test_nerf_symlink_inside_the_folder_is_fine(addon, nerf_world) -> None:
     assert cam.name == "r_0" and cam.data.background_images[0].image.size[:] == (20, 10)
 
 
-def test_instance_image_symlink_out_of_the_instance_is_refused(user_scene, helpers, nerf_world) -> None:
+def test_instance_image_symlink_out_of_the_instance_is_refused(
+    user_scene, helpers, nerf_world
+) -> None:
     inst = nerf_world["scene"] / "ds" / "chair" / "000000"
     views = helpers.random_views(np.random.default_rng(1), 2, 20, 10, rgb=True)
     ds.write_cameras(inst / ds.CAMERAS, views)
@@ -217,14 +261,21 @@ def test_instance_image_symlink_out_of_the_instance_is_refused(user_scene, helpe
     assert tree(nerf_world["root"]) == files
 
 
-def test_bundle_source_instance_cannot_leave_its_dataset(user_scene, helpers, tmp_path: Path) -> None:
+def test_bundle_source_instance_cannot_leave_its_dataset(
+    user_scene, helpers, tmp_path: Path
+) -> None:
     views = helpers.random_views(np.random.default_rng(2), 2, 20, 10)
     b = helpers.make_bundle(tmp_path / "bundle", views)
     doc = json.loads((b / "bundle.json").read_text())
     doc["source"] = {"dataset": str(tmp_path / "ds"), "instance": "../../etc"}
     (b / "bundle.json").write_text(json.dumps(doc))
     files = tree(tmp_path)
-    refused("import_bundle", r"bundle\.json: source\.instance '\.\./\.\./etc' must be a relative path inside", filepath=str(b), images="BACKGROUND")
+    refused(
+        "import_bundle",
+        r"bundle\.json: source\.instance '\.\./\.\./etc' must be a relative path inside",
+        filepath=str(b),
+        images="BACKGROUND",
+    )
     assert helpers.scene_fingerprint() == user_scene
     assert tree(tmp_path) == files
 
@@ -233,8 +284,15 @@ def test_bundle_source_instance_cannot_leave_its_dataset(user_scene, helpers, tm
 # 2. PLY bodies that cannot hold what the header declares
 
 
-def ply(vertices: int, faces: list[list[int]], *, body: bytes | None = None, fmt: str = "binary_little_endian",
-        comment: str = "", vertex_bytes: bytes | None = None) -> bytes:
+def ply(
+    vertices: int,
+    faces: list[list[int]],
+    *,
+    body: bytes | None = None,
+    fmt: str = "binary_little_endian",
+    comment: str = "",
+    vertex_bytes: bytes | None = None,
+) -> bytes:
     """A PLY with ``vertices`` declared (unit-square corners written), faces as lists."""
     header = (
         f"ply\nformat {fmt} 1.0\n" + (f"comment {comment}\n" if comment else "")
@@ -248,7 +306,11 @@ def ply(vertices: int, faces: list[list[int]], *, body: bytes | None = None, fmt
         rows = [" ".join(map(str, corners[i % 5])) for i in range(vertices)]
         rows += [" ".join(map(str, [len(f), *f])) for f in faces]
         return header + ("\n".join(rows) + "\n").encode()
-    out = vertex_bytes if vertex_bytes is not None else b"".join(struct.pack("<3f", *corners[i % 5]) for i in range(vertices))
+    out = (
+        vertex_bytes
+        if vertex_bytes is not None
+        else b"".join(struct.pack("<3f", *corners[i % 5]) for i in range(vertices))
+    )
     for f in faces:
         out += struct.pack(f"<B{len(f)}i", len(f), *f)
     return header + out
@@ -284,9 +346,13 @@ PLY_CASES = {
 
 
 @pytest.mark.parametrize("case", sorted(PLY_CASES), ids=sorted(PLY_CASES))
-def test_lying_ply_is_refused_before_blender_reads_it(case: str, user_scene, helpers, tmp_path: Path) -> None:
+def test_lying_ply_is_refused_before_blender_reads_it(
+    case: str, user_scene, helpers, tmp_path: Path
+) -> None:
     data, message = PLY_CASES[case]
-    b = helpers.make_bundle(tmp_path / "bundle", helpers.random_views(np.random.default_rng(3), 2, 20, 10))
+    b = helpers.make_bundle(
+        tmp_path / "bundle", helpers.random_views(np.random.default_rng(3), 2, 20, 10)
+    )
     (b / "mesh.ply").write_bytes(data)
     files = tree(tmp_path)
     text = refused("import_bundle", r"mesh\.ply: " + message, filepath=str(b))
@@ -298,7 +364,11 @@ def test_lying_ply_is_refused_before_blender_reads_it(case: str, user_scene, hel
 def test_lying_ply_of_a_nerf_file_is_refused(user_scene, helpers, tmp_path: Path) -> None:
     (tmp_path / "cloud.ply").write_bytes(PLY_CASES["2e9-vertices-binary"][0])
     path = write_nerf(tmp_path / "transforms.json", [frame()], ply_file_path="cloud.ply")
-    refused("import_nerf", r"cloud\.ply: truncated body: the header declares 2000000000 vertices", filepath=str(path))
+    refused(
+        "import_nerf",
+        r"cloud\.ply: truncated body: the header declares 2000000000 vertices",
+        filepath=str(path),
+    )
     assert helpers.scene_fingerprint() == user_scene
 
 
@@ -313,7 +383,9 @@ def test_lying_ply_of_a_nerf_file_is_refused(user_scene, helpers, tmp_path: Path
     ids=["quad-and-triangle", "long-header", "ascii", "trailing-bytes"],
 )
 def test_honest_ply_still_imports(data: bytes, addon, helpers, tmp_path: Path) -> None:
-    b = helpers.make_bundle(tmp_path / "bundle", helpers.random_views(np.random.default_rng(4), 2, 20, 10))
+    b = helpers.make_bundle(
+        tmp_path / "bundle", helpers.random_views(np.random.default_rng(4), 2, 20, 10)
+    )
     (b / "mesh.ply").write_bytes(data)
     formats = importlib.import_module(f"{addon.__name__}.formats")
     assert formats.check_mesh_file(b / "mesh.ply") == 5
@@ -344,21 +416,38 @@ def test_nerf_width_over_blenders_limit_is_refused(user_scene, helpers, tmp_path
     [
         ({"h": 70_000}, r"frames\[0\]: image size 20 x 70000 is outside"),
         ({"w": 2, "h": 2}, r"frames\[0\]: image size 2 x 2 is outside"),
-        ({"fl_x": 1000.0, "fl_y": 1.0}, r"frames\[0\]: fx / fy = 1000 needs a pixel aspect over Blender's limit 200"),
-        ({"camera_angle_x": 3.1}, r"frames\[0\]: fx = .* at 20 x 10 needs a 0\.\d+ mm lens .* under Blender's 1 mm minimum"),
+        (
+            {"fl_x": 1000.0, "fl_y": 1.0},
+            r"frames\[0\]: fx / fy = 1000 needs a pixel aspect over Blender's limit 200",
+        ),
+        (
+            {"camera_angle_x": 3.1},
+            r"frames\[0\]: fx = .* at 20 x 10 needs a 0\.\d+ mm lens .* under Blender's 1 mm minimum",
+        ),
     ],
     ids=["height", "tiny", "pixel-aspect", "lens"],
 )
-def test_nerf_intrinsics_blender_cannot_hold_are_refused(top: dict, message: str, user_scene, helpers, tmp_path: Path) -> None:
+def test_nerf_intrinsics_blender_cannot_hold_are_refused(
+    top: dict, message: str, user_scene, helpers, tmp_path: Path
+) -> None:
     path = write_nerf(tmp_path / "transforms.json", [frame()], **top)
     refused("import_nerf", r"transforms\.json: " + message, filepath=str(path))
     assert helpers.scene_fingerprint() == user_scene
 
 
-def test_dataset_and_srn_sizes_over_the_limit_are_refused(user_scene, helpers, tmp_path: Path) -> None:
+def test_dataset_and_srn_sizes_over_the_limit_are_refused(
+    user_scene, helpers, tmp_path: Path
+) -> None:
     inst = tmp_path / "ds" / "chair" / "000000"
-    ds.write_cameras(inst / ds.CAMERAS, [ds.View(K=cv.K_from_fov(40, 70_000, 10), c2w=np.eye(4), width=70_000, height=10)])
-    refused("import_dataset_instance", r"cameras\.json: views\[0\]: image size 70000 x 10 is outside", directory=str(inst))
+    ds.write_cameras(
+        inst / ds.CAMERAS,
+        [ds.View(K=cv.K_from_fov(40, 70_000, 10), c2w=np.eye(4), width=70_000, height=10)],
+    )
+    refused(
+        "import_dataset_instance",
+        r"cameras\.json: views\[0\]: image size 70000 x 10 is outside",
+        directory=str(inst),
+    )
     srn = tmp_path / "srn"
     (srn / "pose").mkdir(parents=True)
     (srn / "intrinsics.txt").write_text("50 16 16 0.\n0. 0. 0.\n1.\n100000 32\n")
@@ -368,7 +457,9 @@ def test_dataset_and_srn_sizes_over_the_limit_are_refused(user_scene, helpers, t
 
 
 def test_largest_resolution_blender_holds_is_exact(addon, tmp_path: Path) -> None:
-    path = write_nerf(tmp_path / "transforms.json", [frame()], w=65536, h=4, fl_x=65536.0, fl_y=65536.0)
+    path = write_nerf(
+        tmp_path / "transforms.json", [frame()], w=65536, h=4, fl_x=65536.0, fl_y=65536.0
+    )
     assert bpy.ops.ns.import_nerf(filepath=str(path)) == {"FINISHED"}
     r = bpy.context.scene.render
     assert (r.resolution_x, r.resolution_y) == (65536, 4)
@@ -389,17 +480,25 @@ def _user_folder(path: Path) -> Path:
 
 
 @pytest.mark.parametrize("where", ["user-folder", "a-file", "inside-the-dataset"])
-def test_reconstruct_refuses_out_at_once(where: str, real_core, user_scene, helpers, tmp_path: Path) -> None:
+def test_reconstruct_refuses_out_at_once(
+    where: str, real_core, user_scene, helpers, tmp_path: Path
+) -> None:
     """Refused by the operator itself, before core starts (no job log is written)."""
     if where == "user-folder":
-        out, message = _user_folder(tmp_path / "work" / "mine"), r"mine: exists and is not a reconstruction bundle"
+        out, message = (
+            _user_folder(tmp_path / "work" / "mine"),
+            r"mine: exists and is not a reconstruction bundle",
+        )
     elif where == "a-file":
         out = tmp_path / "work" / "mine.txt"
         out.parent.mkdir(parents=True)
         out.write_bytes(b"precious\n")
         message = r"mine\.txt: exists and is not a folder; refusing to replace it with a reconstruction bundle"
     else:
-        out, message = real_core["dataset"] / "bundle", r"bundle: is inside the input .*ds; write the reconstruction bundle somewhere else"
+        out, message = (
+            real_core["dataset"] / "bundle",
+            r"bundle: is inside the input .*ds; write the reconstruction bundle somewhere else",
+        )
     watched = [tmp_path / "work", real_core["dataset"]]
     before = {str(w): tree(w) for w in watched if w.exists()}
     refused("reconstruct", message, out=str(out), **real_core["args"])
@@ -435,20 +534,32 @@ def test_core_refusal_reaches_the_report(real_core, user_scene, helpers, tmp_pat
     )  # fmt: skip
     t.join(5)
     assert made.is_set(), text
-    assert tree(out) == {"notes": "dir", "thesis.tex": b"\\documentclass{article} % mine\n", "notes/todo.txt": b"back up the thesis\n"}
+    assert tree(out) == {
+        "notes": "dir",
+        "thesis.tex": b"\\documentclass{article} % mine\n",
+        "notes/todo.txt": b"back up the thesis\n",
+    }
     assert sorted(p.name for p in work.iterdir()) == ["mine"]  # no .tmp- sibling left
     assert tree(real_core["dataset"]) == before_ds
     assert helpers.scene_fingerprint() == user_scene
-    item = next(it for it in bpy.context.window_manager.neural_scenes_jobs if it.slot == "reconstruct")
+    item = next(
+        it for it in bpy.context.window_manager.neural_scenes_jobs if it.slot == "reconstruct"
+    )
     assert item.state == "FAILED" and "exists and is not a reconstruction bundle" in item.message
 
 
 def test_reconstruct_replaces_its_own_bundle(real_core, helpers, tmp_path: Path) -> None:
     """The check lets a bundle of ours through: the real core replaces it."""
-    out = helpers.make_bundle(tmp_path / "bundle", helpers.random_views(np.random.default_rng(5), 3, 20, 10), method="old")
+    out = helpers.make_bundle(
+        tmp_path / "bundle", helpers.random_views(np.random.default_rng(5), 3, 20, 10), method="old"
+    )
     assert bpy.ops.ns.reconstruct(out=str(out), images="NONE", **real_core["args"]) == {"FINISHED"}
     doc = json.loads((out / "bundle.json").read_text())
-    assert doc["kind"] == KIND and doc["method"] == "onet" and doc["source"]["instance"] == "sphere/000001"
+    assert (
+        doc["kind"] == KIND
+        and doc["method"] == "onet"
+        and doc["source"]["instance"] == "sphere/000001"
+    )
     assert [c.name for c in bpy.context.scene.collection.children] == ["onet sphere/000001"]
 
 
@@ -461,7 +572,9 @@ def _cube() -> None:
     bpy.context.active_object.select_set(True)
 
 
-def test_render_selection_refuses_a_user_folder(addon, addon_prefs, helpers, tmp_path: Path) -> None:
+def test_render_selection_refuses_a_user_folder(
+    addon, addon_prefs, helpers, tmp_path: Path
+) -> None:
     addon_prefs.log_dir = str(tmp_path / "logs")
     _cube()
     before = helpers.scene_fingerprint()
@@ -476,14 +589,18 @@ def test_render_selection_refuses_a_user_folder(addon, addon_prefs, helpers, tmp
     assert helpers.scene_fingerprint() == before  # nothing rendered
 
 
-def test_render_selection_checks_again_before_the_swap(addon, addon_prefs, helpers, tmp_path: Path) -> None:
+def test_render_selection_checks_again_before_the_swap(
+    addon, addon_prefs, helpers, tmp_path: Path
+) -> None:
     """A folder that appears while the views render is not swapped away either."""
     addon_prefs.log_dir = str(tmp_path / "logs")
     _cube()
     runner = importlib.import_module(f"{addon.__name__}.runner")
     before = helpers.scene_fingerprint()
     out = tmp_path / "mine"
-    assert bpy.ops.ns.render_selection(out=str(out), views=1, resolution=16, samples=1, mode="ASYNC") == {"FINISHED"}
+    assert bpy.ops.ns.render_selection(
+        out=str(out), views=1, resolution=16, samples=1, mode="ASYNC"
+    ) == {"FINISHED"}
     runner.poll("selection")  # prepared, nothing written yet
     runner.poll("selection")  # the instance is being assembled beside its place (checked free then)
     assert [p.name.startswith(".tmp-Cube-") for p in (out / "selection").iterdir()] == [True]
@@ -501,14 +618,18 @@ def test_render_selection_checks_again_before_the_swap(addon, addon_prefs, helpe
     assert after == before
 
 
-def test_render_selection_honours_the_umask_and_replaces_its_own(addon, addon_prefs, tmp_path: Path) -> None:
+def test_render_selection_honours_the_umask_and_replaces_its_own(
+    addon, addon_prefs, tmp_path: Path
+) -> None:
     addon_prefs.log_dir = str(tmp_path / "logs")
     _cube()
     out = tmp_path / "mine"
     old = os.umask(0o027)
     try:
         for _ in range(2):  # the second run replaces the instance the first wrote
-            r = bpy.ops.ns.render_selection(out=str(out), views=1, resolution=16, samples=1, mode="WAIT", timeout=120)
+            r = bpy.ops.ns.render_selection(
+                out=str(out), views=1, resolution=16, samples=1, mode="WAIT", timeout=120
+            )
             assert r == {"FINISHED"}
     finally:
         os.umask(old)

@@ -92,8 +92,16 @@ class InstanceSpec:
     overrides: dict = field(default_factory=dict)
 
 
-def ring_views(loc: np.ndarray, scale: float, n: int, size: int, fov: float = 40.0,
-               elevation: float = 0.35, distance: float = 2.4, phase: float = 0.0) -> list[ds.View]:
+def ring_views(
+    loc: np.ndarray,
+    scale: float,
+    n: int,
+    size: int,
+    fov: float = 40.0,
+    elevation: float = 0.35,
+    distance: float = 2.4,
+    phase: float = 0.0,
+) -> list[ds.View]:
     """n cameras on a ring around loc, looking at it, at ``distance * scale``."""
     views = []
     K = cv.K_from_fov(fov, size, size)
@@ -101,18 +109,29 @@ def ring_views(loc: np.ndarray, scale: float, n: int, size: int, fov: float = 40
         a = phase + 2 * np.pi * k / n
         d = np.array([np.cos(a), np.sin(a), elevation])
         eye = np.asarray(loc) + distance * scale * d / np.linalg.norm(d)
-        views.append(ds.View(K=K, c2w=cv.look_at(eye, loc), width=size, height=size,
-                             near=0.5 * distance * scale, far=1.5 * distance * scale))
+        views.append(
+            ds.View(
+                K=K,
+                c2w=cv.look_at(eye, loc),
+                width=size,
+                height=size,
+                near=0.5 * distance * scale,
+                far=1.5 * distance * scale,
+            )
+        )
     return views
 
 
-def render_view(world_mesh: trimesh.Trimesh, loc: np.ndarray, scale: float, view: ds.View
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_view(
+    world_mesh: trimesh.Trimesh, loc: np.ndarray, scale: float, view: ds.View
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rgba uint8 (H, W, 4), planar depth (H, W), world normals (H, W, 3)) of a mesh whose
     surface colour is colour_field(canonical position)."""
     from core.texture import face_normals, interpolate, rasterize_mesh
 
-    r = rasterize_mesh(world_mesh.vertices, world_mesh.faces, view.K, view.c2w, view.width, view.height)
+    r = rasterize_mesh(
+        world_mesh.vertices, world_mesh.faces, view.K, view.c2w, view.width, view.height
+    )
     mask = r.mask
     rgba = np.zeros((view.height, view.width, 4), dtype=np.uint8)
     normal = np.zeros((view.height, view.width, 3), dtype=np.float32)
@@ -125,27 +144,36 @@ def render_view(world_mesh: trimesh.Trimesh, loc: np.ndarray, scale: float, view
     return rgba, r.depth.astype(np.float32), normal
 
 
-def write_instance(root: Path, spec: InstanceSpec, n_points: int, n_surface: int, n_views: int,
-                   image_size: int) -> None:
+def write_instance(
+    root: Path, spec: InstanceSpec, n_points: int, n_surface: int, n_views: int, image_size: int
+) -> None:
     from PIL import Image
 
     rng = np.random.default_rng(spec.seed)
     loc = np.asarray(spec.loc, dtype=np.float64)
     with ds.atomic_instance_dir(root / spec.iid, ds.is_instance_dir) as tmp:
-        ds.atomic_write_json(tmp / ds.PARAMS, {"kind": spec.shape.kind,
-                                               "extents": list(spec.shape.extents),
-                                               "seed": spec.seed})
+        ds.atomic_write_json(
+            tmp / ds.PARAMS,
+            {"kind": spec.shape.kind, "extents": list(spec.shape.extents), "seed": spec.seed},
+        )
         mesh = spec.shape.mesh()
         ds.atomic_write_bytes(tmp / ds.MESH, mesh.export(file_type="ply"))
         pts = rng.uniform(-PAD, PAD, size=(n_points, 3)).astype(np.float32)
-        ds.write_points(tmp / ds.POINTS, ds.Points(pts, spec.shape.inside(pts), loc.astype(np.float32), spec.scale))
+        ds.write_points(
+            tmp / ds.POINTS,
+            ds.Points(pts, spec.shape.inside(pts), loc.astype(np.float32), spec.scale),
+        )
         surf, nrm = spec.shape.surface(n_surface, rng)
         surf = spec.overrides.get("pointcloud_points", surf)
         nrm = spec.overrides.get("pointcloud_normals", nrm)
         # Written with np.savez directly: the writer would (rightly) keep us from saving bad data.
-        np.savez(tmp / ds.POINTCLOUD, points=np.asarray(surf, np.float32),
-                 normals=np.asarray(nrm, np.float32), loc=loc.astype(np.float32),
-                 scale=np.float32(spec.scale))
+        np.savez(
+            tmp / ds.POINTCLOUD,
+            points=np.asarray(surf, np.float32),
+            normals=np.asarray(nrm, np.float32),
+            loc=loc.astype(np.float32),
+            scale=np.float32(spec.scale),
+        )
         views = ring_views(loc, spec.scale, n_views, image_size, phase=0.3 * spec.seed)
         world = trimesh.Trimesh(mesh.vertices * spec.scale + loc, mesh.faces, process=False)
         for i, v in enumerate(views):
@@ -154,16 +182,45 @@ def write_instance(root: Path, spec: InstanceSpec, n_points: int, n_surface: int
             Image.fromarray(rgba).save(tmp / f"rgb/{i:06d}.png")
             ds.write_depth(tmp / f"depth/{i:06d}.exr", depth)
             ds.write_normal(tmp / f"normal/{i:06d}.exr", normal)
-            v.rgb, v.depth, v.normal = f"rgb/{i:06d}.png", f"depth/{i:06d}.exr", f"normal/{i:06d}.exr"
+            v.rgb, v.depth, v.normal = (
+                f"rgb/{i:06d}.png",
+                f"depth/{i:06d}.exr",
+                f"normal/{i:06d}.exr",
+            )
         ds.write_cameras(tmp / ds.CAMERAS, views)
 
 
 DEFAULT_INSTANCES = (
-    InstanceSpec("sphere/000000", Shape("sphere"), loc=(0.1, -0.2, 0.5), scale=1.2, split="train", seed=1),
-    InstanceSpec("box/000000", Shape("box", (1.0, 0.6, 0.4)), loc=(0.0, 0.3, 0.4), scale=0.8, split="train", seed=2),
-    InstanceSpec("box/000001", Shape("box", (0.5, 1.0, 0.7)), loc=(-0.2, 0.0, 0.6), scale=1.0, split="train", seed=3),
-    InstanceSpec("sphere/000001", Shape("sphere"), loc=(0.0, 0.0, 0.7), scale=1.4, split="val", seed=4),
-    InstanceSpec("box/000002", Shape("box", (0.8, 0.9, 1.0)), loc=(0.3, 0.1, 0.5), scale=0.9, split="test", seed=5),
+    InstanceSpec(
+        "sphere/000000", Shape("sphere"), loc=(0.1, -0.2, 0.5), scale=1.2, split="train", seed=1
+    ),
+    InstanceSpec(
+        "box/000000",
+        Shape("box", (1.0, 0.6, 0.4)),
+        loc=(0.0, 0.3, 0.4),
+        scale=0.8,
+        split="train",
+        seed=2,
+    ),
+    InstanceSpec(
+        "box/000001",
+        Shape("box", (0.5, 1.0, 0.7)),
+        loc=(-0.2, 0.0, 0.6),
+        scale=1.0,
+        split="train",
+        seed=3,
+    ),
+    InstanceSpec(
+        "sphere/000001", Shape("sphere"), loc=(0.0, 0.0, 0.7), scale=1.4, split="val", seed=4
+    ),
+    InstanceSpec(
+        "box/000002",
+        Shape("box", (0.8, 0.9, 1.0)),
+        loc=(0.3, 0.1, 0.5),
+        scale=0.9,
+        split="test",
+        seed=5,
+    ),
 )
 
 
@@ -177,9 +234,13 @@ def make_synthetic_dataset(
 ) -> ds.Dataset:
     """Write a dataset at ``root`` and return it opened (validated by the reader)."""
     root = Path(root)
-    manifest = ds.new_manifest(seed=11, settings={"synthetic": True, "views": n_views},
-                               classes=sorted({s.iid.split("/")[0] for s in instances}),
-                               generator_version="tests", blender_version=None)
+    manifest = ds.new_manifest(
+        seed=11,
+        settings={"synthetic": True, "views": n_views},
+        classes=sorted({s.iid.split("/")[0] for s in instances}),
+        generator_version="tests",
+        blender_version=None,
+    )
     for s in instances:
         write_instance(root, s, n_points, n_surface, n_views, image_size)
         manifest["instances"][s.iid] = {"seed": s.seed, "status": "complete"}
@@ -222,16 +283,29 @@ def synth():
     import types
 
     return types.SimpleNamespace(
-        Shape=Shape, InstanceSpec=InstanceSpec, colour_field=colour_field, ring_views=ring_views,
-        render_view=render_view, make_synthetic_dataset=make_synthetic_dataset,
-        DEFAULT_INSTANCES=DEFAULT_INSTANCES, TINY_ONET=dict(TINY_ONET), TINY_TRAIN=dict(TINY_TRAIN),
+        Shape=Shape,
+        InstanceSpec=InstanceSpec,
+        colour_field=colour_field,
+        ring_views=ring_views,
+        render_view=render_view,
+        make_synthetic_dataset=make_synthetic_dataset,
+        DEFAULT_INSTANCES=DEFAULT_INSTANCES,
+        TINY_ONET=dict(TINY_ONET),
+        TINY_TRAIN=dict(TINY_TRAIN),
     )
 
 
 #: A tiny ONet (a few thousand parameters) for fast trainer and CLI tests.
-TINY_ONET = {"model.c_dim": 16, "model.encoder_hidden": 16, "model.decoder_hidden": 16,
-             "data.n_points": 256, "data.n_inputs": 128, "extraction.resolution0": 8,
-             "extraction.upsampling_steps": 1, "extraction.eval_batch": 20_000}
+TINY_ONET = {
+    "model.c_dim": 16,
+    "model.encoder_hidden": 16,
+    "model.decoder_hidden": 16,
+    "data.n_points": 256,
+    "data.n_inputs": 128,
+    "extraction.resolution0": 8,
+    "extraction.upsampling_steps": 1,
+    "extraction.eval_batch": 20_000,
+}
 #: The trainer settings the tiny ONet trains with (the paper's batch 64 would be slow here).
 TINY_TRAIN = {"lr": 1e-3, "batch_size": 2}
 

@@ -25,9 +25,17 @@ def test_bundle_is_world_frame_with_source_cameras(synthetic_dataset: Path, tmp_
     inst = d.instance("box/000002")
     mesh = _canonical_box(inst)
     metrics = mesh_scores(mesh, inst, n_samples=20_000)
-    out = cb.write_bundle(tmp_path / "b", method="onet", dataset=d, instance=inst, mesh=mesh,
-                          metrics=metrics, config={"threshold": 0.2}, seed=3,
-                          extras={"n_evaluated": np.int64(12), "bad": float("nan")})
+    out = cb.write_bundle(
+        tmp_path / "b",
+        method="onet",
+        dataset=d,
+        instance=inst,
+        mesh=mesh,
+        metrics=metrics,
+        config={"threshold": 0.2},
+        seed=3,
+        extras={"n_evaluated": np.int64(12), "bad": float("nan")},
+    )
     b = read_bundle(out)  # the add-on's reader validates files, conventions and cameras
     assert b.method == "onet" and b.source["instance"] == "box/000002"
     assert b.files == {"mesh": "mesh.ply", "cameras": "cameras.json", "preview": "preview.png"}
@@ -61,7 +69,7 @@ def test_preview_shows_the_mesh_where_the_view_sees_the_object(synthetic_dataset
     v = inst.views()[0]
     gap = max(2, v.width // 32)
     assert img.shape == (v.height, 2 * v.width + gap, 3) and img.dtype == np.uint8
-    left, right = img[:, : v.width], img[:, v.width + gap:]
+    left, right = img[:, : v.width], img[:, v.width + gap :]
     alpha = inst.load_rgba(0)[..., 3] > 0
     rendered = np.any(left < 250, axis=-1)
     # The ground truth mesh, rendered from the same camera, covers the same pixels.
@@ -71,14 +79,16 @@ def test_preview_shows_the_mesh_where_the_view_sees_the_object(synthetic_dataset
     assert min(big.shape[:2]) >= 256
 
 
-def test_failed_bundle_leaves_nothing_and_keeps_the_old_one(synthetic_dataset: Path, tmp_path: Path,
-                                                            monkeypatch) -> None:
+def test_failed_bundle_leaves_nothing_and_keeps_the_old_one(
+    synthetic_dataset: Path, tmp_path: Path, monkeypatch
+) -> None:
     d = ds.Dataset(synthetic_dataset)
     inst = d.instance("box/000002")
     mesh = _canonical_box(inst)
     target = tmp_path / "bundle"
-    cb.write_bundle(target, method="onet", dataset=d, instance=inst, mesh=mesh, metrics={},
-                    config={}, seed=0)
+    cb.write_bundle(
+        target, method="onet", dataset=d, instance=inst, mesh=mesh, metrics={}, config={}, seed=0
+    )
     before = (target / "bundle.json").read_bytes()
 
     def boom(*a, **k):
@@ -86,24 +96,50 @@ def test_failed_bundle_leaves_nothing_and_keeps_the_old_one(synthetic_dataset: P
 
     monkeypatch.setattr(cb, "render_preview", boom)
     with pytest.raises(RuntimeError):
-        cb.write_bundle(target, method="onet", dataset=d, instance=inst, mesh=mesh,
-                        metrics={"iou": 0.1}, config={}, seed=1)
+        cb.write_bundle(
+            target,
+            method="onet",
+            dataset=d,
+            instance=inst,
+            mesh=mesh,
+            metrics={"iou": 0.1},
+            config={},
+            seed=1,
+        )
     assert (target / "bundle.json").read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bundle"]  # no temporaries left
     with pytest.raises(RuntimeError):
-        cb.write_bundle(tmp_path / "new", method="onet", dataset=d, instance=inst, mesh=mesh,
-                        metrics={}, config={}, seed=1)
+        cb.write_bundle(
+            tmp_path / "new",
+            method="onet",
+            dataset=d,
+            instance=inst,
+            mesh=mesh,
+            metrics={},
+            config={},
+            seed=1,
+        )
     assert not (tmp_path / "new").exists()
 
 
-def test_empty_reconstruction_still_makes_a_valid_bundle(synthetic_dataset: Path, tmp_path: Path) -> None:
+def test_empty_reconstruction_still_makes_a_valid_bundle(
+    synthetic_dataset: Path, tmp_path: Path
+) -> None:
     d = ds.Dataset(synthetic_dataset)
     inst = d.instance("box/000002")
     empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
     metrics = mesh_scores(empty, inst, n_samples=1000)
     assert metrics["empty_mesh"] is True and metrics["iou"] == 0.0
-    out = cb.write_bundle(tmp_path / "b", method="onet", dataset=d, instance=inst, mesh=empty,
-                          metrics=metrics, config={}, seed=0)
+    out = cb.write_bundle(
+        tmp_path / "b",
+        method="onet",
+        dataset=d,
+        instance=inst,
+        mesh=empty,
+        metrics=metrics,
+        config={},
+        seed=0,
+    )
     assert read_bundle(out).metrics["empty_mesh"] is True
     preview = np.asarray(Image.open(out / "preview.png"))
     assert preview.shape[2] == 3
@@ -112,12 +148,23 @@ def test_empty_reconstruction_still_makes_a_valid_bundle(synthetic_dataset: Path
 def test_textured_bundle_from_the_source_views(synthetic_dataset: Path, tmp_path: Path) -> None:
     d = ds.Dataset(synthetic_dataset)
     inst = d.instance("box/000002")
-    src = cb.write_bundle(tmp_path / "b", method="onet", dataset=d, instance=inst,
-                          mesh=_canonical_box(inst), metrics={"iou": 1.0}, config={}, seed=0)
-    result = cb.write_textured_bundle(read_bundle(src), d, tmp_path / "t", max_faces=500,
-                                      texture_size=128)
+    src = cb.write_bundle(
+        tmp_path / "b",
+        method="onet",
+        dataset=d,
+        instance=inst,
+        mesh=_canonical_box(inst),
+        metrics={"iou": 1.0},
+        config={},
+        seed=0,
+    )
+    result = cb.write_textured_bundle(
+        read_bundle(src), d, tmp_path / "t", max_faces=500, texture_size=128
+    )
     t = read_bundle(tmp_path / "t")
-    assert {"mesh", "cameras", "preview", "mesh_glb", "mesh_obj", "mesh_mtl", "texture"} == set(t.files)
+    assert {"mesh", "cameras", "preview", "mesh_glb", "mesh_obj", "mesh_mtl", "texture"} == set(
+        t.files
+    )
     assert t.doc["texture"]["faces"] == result["faces"] <= 500
     assert t.doc["texture"]["faces_in"] == len(inst.load_mesh().faces)
     assert t.metrics == {"iou": 1.0}  # the source bundle's record is kept

@@ -43,12 +43,23 @@ def _assert_user_files_intact(out: Path) -> None:
 
 
 def _train_config(out: Path, iterations: int) -> TrainConfig:
-    return TrainConfig(iterations=iterations, out=str(out), validate_every=1, checkpoint_every=1,
-                       log_every=1, val_points=500, progress_bar=False, threads=1, lr=1e-3, batch_size=2)
+    return TrainConfig(
+        iterations=iterations,
+        out=str(out),
+        validate_every=1,
+        checkpoint_every=1,
+        log_every=1,
+        val_points=500,
+        progress_bar=False,
+        threads=1,
+        lr=1e-3,
+        batch_size=2,
+    )
 
 
-def test_stale_checkpoint_temporaries_go_at_start_and_resume(synthetic_dataset: Path, tmp_path: Path,
-                                                             tiny_onet_config) -> None:
+def test_stale_checkpoint_temporaries_go_at_start_and_resume(
+    synthetic_dataset: Path, tmp_path: Path, tiny_onet_config
+) -> None:
     d = ds.Dataset(synthetic_dataset)
     out = tmp_path / "run"
     out.mkdir()
@@ -61,7 +72,9 @@ def test_stale_checkpoint_temporaries_go_at_start_and_resume(synthetic_dataset: 
 
     (out / ".tmp-k3_x9zq1.pt").write_bytes(b"\0" * 4096)  # mkstemp's shape of name
     Trainer.resume(out / ck.LAST, d, {"iterations": 2}).fit()
-    assert sorted(p.name for p in out.glob(".tmp-*.pt")) == [".tmp-dir.pt"]  # only the user's folder
+    assert sorted(p.name for p in out.glob(".tmp-*.pt")) == [
+        ".tmp-dir.pt"
+    ]  # only the user's folder
     _assert_user_files_intact(out)
     assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 2
 
@@ -88,18 +101,45 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def test_kill_9_during_a_checkpoint_save_then_resume(synthetic_dataset: Path, tmp_path: Path,
-                                                     tiny_onet_flags: list[str], tiny_onet_config) -> None:
+def test_kill_9_during_a_checkpoint_save_then_resume(
+    synthetic_dataset: Path, tmp_path: Path, tiny_onet_flags: list[str], tiny_onet_config
+) -> None:
     """A real training process is SIGKILLed halfway through writing its iteration-2 checkpoint:
     the iteration-1 checkpoint survives, the half-written temporary (mode 0666 & ~umask) stays
     until --resume, which deletes it and nothing of the user's."""
     out = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "KILL_AT": "2"}
     killed = subprocess.run(
-        [sys.executable, "-c", _DYING_SAVE, "train", "onet", "--dataset", str(synthetic_dataset),
-         "--out", str(out), "--iterations", "2", "--checkpoint-every", "1", "--validate-every", "1",
-         "--val-points", "500", "--threads", "1", "--no-progress-bar", *tiny_onet_flags],
-        env=env, cwd=ROOT, capture_output=True, text=True, timeout=120, umask=0o027)
+        [
+            sys.executable,
+            "-c",
+            _DYING_SAVE,
+            "train",
+            "onet",
+            "--dataset",
+            str(synthetic_dataset),
+            "--out",
+            str(out),
+            "--iterations",
+            "2",
+            "--checkpoint-every",
+            "1",
+            "--validate-every",
+            "1",
+            "--val-points",
+            "500",
+            "--threads",
+            "1",
+            "--no-progress-bar",
+            *tiny_onet_flags,
+        ],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        umask=0o027,
+    )
     assert killed.returncode == -9, killed.stderr
     assert ck.load_checkpoint(out / ck.LAST)["iteration"] == 1  # the previous one, whole
     temps = [p for p in out.glob(".tmp-*.pt") if p.is_file()]

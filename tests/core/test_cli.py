@@ -19,9 +19,27 @@ PROGRESS = re.compile(r"^NS_PROGRESS (\d+) (\d+) (.+)$")
 
 
 def _train(dataset: Path, out: Path, flags: list[str], *extra: str) -> int:
-    return main(["train", "onet", "--dataset", str(dataset), "--out", str(out), "--iterations", "6",
-                 "--validate-every", "3", "--checkpoint-every", "3", "--val-points", "1000",
-                 "--no-progress-bar", *flags, *extra])
+    return main(
+        [
+            "train",
+            "onet",
+            "--dataset",
+            str(dataset),
+            "--out",
+            str(out),
+            "--iterations",
+            "6",
+            "--validate-every",
+            "3",
+            "--checkpoint-every",
+            "3",
+            "--val-points",
+            "1000",
+            "--no-progress-bar",
+            *flags,
+            *extra,
+        ]
+    )
 
 
 def _progress(err: str) -> list[tuple[int, int, str]]:
@@ -37,40 +55,71 @@ def trained(synthetic_dataset: Path, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("cli") / "run"
     flags = []
-    for k, v in {"model.c_dim": 16, "model.encoder_hidden": 16, "model.decoder_hidden": 16,
-                 "data.n_points": 256, "data.n_inputs": 128, "batch_size": 2, "lr": 1e-3,
-                 "extraction.resolution0": 8, "extraction.upsampling_steps": 1}.items():
+    for k, v in {
+        "model.c_dim": 16,
+        "model.encoder_hidden": 16,
+        "model.decoder_hidden": 16,
+        "data.n_points": 256,
+        "data.n_inputs": 128,
+        "batch_size": 2,
+        "lr": 1e-3,
+        "extraction.resolution0": 8,
+        "extraction.upsampling_steps": 1,
+    }.items():
         flags += [f"--{k.replace('_', '-')}", str(v)]
     assert _train(synthetic_dataset, out, flags, "--log-every", "2") == 0
     return out
 
 
-def test_train_writes_the_run_and_progress_lines(synthetic_dataset: Path, tmp_path: Path, capsys,
-                                                 tiny_onet_flags: list[str]) -> None:
+def test_train_writes_the_run_and_progress_lines(
+    synthetic_dataset: Path, tmp_path: Path, capsys, tiny_onet_flags: list[str]
+) -> None:
     out = tmp_path / "run"
-    assert _train(synthetic_dataset, out, tiny_onet_flags, "--progress-lines", "--log-every", "2") == 0
+    assert (
+        _train(synthetic_dataset, out, tiny_onet_flags, "--progress-lines", "--log-every", "2") == 0
+    )
     cap = capsys.readouterr()
     steps = _progress(cap.err)
     assert [s[:2] for s in steps] == [(2, 6), (3, 6), (4, 6), (6, 6)]  # log and val steps
     assert "val_iou" in steps[-1][2]
     assert "trained onet to iteration 6" in cap.out
-    assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "model_best.pt", "log.jsonl",
-                                               "training_curve.png", "config.json"}
+    assert {p.name for p in out.iterdir()} == {
+        "checkpoint.pt",
+        "model_best.pt",
+        "log.jsonl",
+        "training_curve.png",
+        "config.json",
+    }
     # --resume with the same command and more iterations continues the run.
     assert _train(synthetic_dataset, out, tiny_onet_flags, "--resume", "--iterations", "8") == 0
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert log[-1]["iteration"] == 8
     # ... but changing a setting of the run is refused.
     capsys.readouterr()
-    assert _train(synthetic_dataset, out, [*tiny_onet_flags, "--model.c-dim", "32"], "--resume") == 1
+    assert (
+        _train(synthetic_dataset, out, [*tiny_onet_flags, "--model.c-dim", "32"], "--resume") == 1
+    )
     assert "cannot change model.c_dim" in capsys.readouterr().err
 
 
-def test_reconstruct_single_instance_and_split(trained: Path, synthetic_dataset: Path,
-                                               tmp_path: Path, capsys) -> None:
+def test_reconstruct_single_instance_and_split(
+    trained: Path, synthetic_dataset: Path, tmp_path: Path, capsys
+) -> None:
     ckpt = trained / "model_best.pt"
-    rc = main(["reconstruct", "--checkpoint", str(ckpt), "--instance", "box/000002",
-               "--out", str(tmp_path / "one"), "--progress-lines", "--n-samples", "5000"])
+    rc = main(
+        [
+            "reconstruct",
+            "--checkpoint",
+            str(ckpt),
+            "--instance",
+            "box/000002",
+            "--out",
+            str(tmp_path / "one"),
+            "--progress-lines",
+            "--n-samples",
+            "5000",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     b = read_bundle(tmp_path / "one")
     assert b.source["instance"] == "box/000002" and b.source["checkpoint"] == str(ckpt.resolve())
@@ -78,9 +127,24 @@ def test_reconstruct_single_instance_and_split(trained: Path, synthetic_dataset:
     assert b.doc["reconstruction"]["extraction"] == "mise"
     assert _progress(capsys.readouterr().err)[-1][:2] == (1, 1)
     # A split: one bundle per instance under OUT/<class>/<instance>; options override the config.
-    rc = main(["reconstruct", "--checkpoint", str(ckpt), "--dataset", str(synthetic_dataset),
-               "--split", "val", "--out", str(tmp_path / "split"), "-o", "extraction=dense",
-               "-o", "threshold=0.3", "--no-metrics"])
+    rc = main(
+        [
+            "reconstruct",
+            "--checkpoint",
+            str(ckpt),
+            "--dataset",
+            str(synthetic_dataset),
+            "--split",
+            "val",
+            "--out",
+            str(tmp_path / "split"),
+            "-o",
+            "extraction=dense",
+            "-o",
+            "threshold=0.3",
+            "--no-metrics",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     b = read_bundle(tmp_path / "split" / "sphere" / "000001")
     assert b.doc["reconstruction"]["extraction"] == "dense"
@@ -88,27 +152,53 @@ def test_reconstruct_single_instance_and_split(trained: Path, synthetic_dataset:
     assert b.config["method"]["extraction"]["threshold"] == 0.3 and b.metrics == {}
 
 
-def test_eval_writes_markdown_and_json(trained: Path, synthetic_dataset: Path, tmp_path: Path,
-                                       capsys) -> None:
-    rc = main(["eval", "--checkpoint", str(trained / LAST), "--split", "train", "--out",
-               str(tmp_path / "eval"), "--n-samples", "5000", "--bundles"])
+def test_eval_writes_markdown_and_json(
+    trained: Path, synthetic_dataset: Path, tmp_path: Path, capsys
+) -> None:
+    rc = main(
+        [
+            "eval",
+            "--checkpoint",
+            str(trained / LAST),
+            "--split",
+            "train",
+            "--out",
+            str(tmp_path / "eval"),
+            "--n-samples",
+            "5000",
+            "--bundles",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     doc = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     ids = ds.Dataset(synthetic_dataset).split("train")
     assert sorted(doc["instances"]) == sorted(ids) and doc["split"] == "train"
-    keys = {"iou", "chamfer_l1", "accuracy", "completeness", "normal_consistency",
-            "fscore@0.005", "fscore@0.01", "fscore@0.02"}
+    keys = {
+        "iou",
+        "chamfer_l1",
+        "accuracy",
+        "completeness",
+        "normal_consistency",
+        "fscore@0.005",
+        "fscore@0.01",
+        "fscore@0.02",
+    }
     for m in doc["instances"].values():
         assert keys <= set(m)
         assert m["chamfer_l1"] == pytest.approx((m["accuracy"] + m["completeness"]) / 2)
     kept = [m for m in doc["instances"].values() if not m["empty_mesh"]]
     assert doc["n_empty"] == len(ids) - len(kept) and doc["n_instances"] == len(ids)
     for k in keys:
-        assert doc["mean_penalised"][k] == pytest.approx(np.mean([m[k] for m in doc["instances"].values()]))
+        assert doc["mean_penalised"][k] == pytest.approx(
+            np.mean([m[k] for m in doc["instances"].values()])
+        )
         if kept:
             assert doc["mean"][k] == pytest.approx(np.mean([m[k] for m in kept]))
     md = (tmp_path / "eval" / "metrics.md").read_text()
-    assert "| instance | IoU | Chamfer-L1 | Accuracy | Completeness | NC | F@0.5% | F@1% | F@2% |" in md
+    assert (
+        "| instance | IoU | Chamfer-L1 | Accuracy | Completeness | NC | F@0.5% | F@1% | F@2% |"
+        in md
+    )
     # header, instances, mean, penalised mean (the rule line starts "|---")
     assert md.count("\n| ") == len(ids) + 3
     assert f"{doc['mean_penalised']['iou']:.4f}" in md.split("penalised mean")[1]
@@ -120,24 +210,60 @@ def test_eval_summary_keeps_empty_meshes_apart() -> None:
     """One empty mesh must not move the mean: it is counted, and only the penalised mean has it."""
     from core.evaluate import metrics_markdown, summarise
 
-    per = {"a/0": {"iou": 0.8, "chamfer_l1": 0.06, "empty_mesh": False},
-           "a/1": {"iou": 0.6, "chamfer_l1": 0.07, "empty_mesh": False},
-           "b/0": {"iou": 0.0, "chamfer_l1": 3 ** 0.5, "empty_mesh": True}}
+    per = {
+        "a/0": {"iou": 0.8, "chamfer_l1": 0.06, "empty_mesh": False},
+        "a/1": {"iou": 0.6, "chamfer_l1": 0.07, "empty_mesh": False},
+        "b/0": {"iou": 0.0, "chamfer_l1": 3**0.5, "empty_mesh": True},
+    }
     s = summarise(per)
     assert s["n_empty"] == 1 and s["n_instances"] == 3
     assert s["mean"]["chamfer_l1"] == pytest.approx(0.065)
-    assert s["mean_penalised"]["chamfer_l1"] == pytest.approx((0.13 + 3 ** 0.5) / 3)
-    md = metrics_markdown({"method": "m", "split": "test", "checkpoint": "c", "dataset": "d",
-                           "checkpoint_iteration": 1, "instances": per, **s})
+    assert s["mean_penalised"]["chamfer_l1"] == pytest.approx((0.13 + 3**0.5) / 3)
+    md = metrics_markdown(
+        {
+            "method": "m",
+            "split": "test",
+            "checkpoint": "c",
+            "dataset": "d",
+            "checkpoint_iteration": 1,
+            "instances": per,
+            **s,
+        }
+    )
     assert "| b/0 (empty) |" in md and "| **mean** (2 non-empty) | 0.7000 | 0.0650 |" in md
     assert "(3 instances, 1 empty)" in md and "| penalised mean (all 3) | 0.4667 |" in md
 
 
 def test_export_textures_a_bundle(trained: Path, tmp_path: Path, capsys) -> None:
-    assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--instance", "box/000002",
-                 "--out", str(tmp_path / "b"), "--no-metrics"]) == 0
-    rc = main(["export", "--bundle", str(tmp_path / "b"), "--out", str(tmp_path / "t"),
-               "--max-faces", "800", "--texture-size", "128", "--progress-lines"])
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(trained / LAST),
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "b"),
+                "--no-metrics",
+            ]
+        )
+        == 0
+    )
+    rc = main(
+        [
+            "export",
+            "--bundle",
+            str(tmp_path / "b"),
+            "--out",
+            str(tmp_path / "t"),
+            "--max-faces",
+            "800",
+            "--texture-size",
+            "128",
+            "--progress-lines",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     t = read_bundle(tmp_path / "t")
     assert {"mesh_glb", "mesh_obj", "mesh_mtl", "texture"} <= set(t.files)
@@ -168,8 +294,9 @@ def test_invalid_dataset(copy_dataset, tmp_path: Path, capsys, tiny_onet_flags) 
 
 
 @pytest.mark.parametrize("cloud", ["nan", "empty"])
-def test_bad_point_cloud_at_train_reconstruct_eval(copy_dataset, trained: Path, tmp_path: Path,
-                                                   capsys, tiny_onet_flags, cloud: str) -> None:
+def test_bad_point_cloud_at_train_reconstruct_eval(
+    copy_dataset, trained: Path, tmp_path: Path, capsys, tiny_onet_flags, cloud: str
+) -> None:
     root = copy_dataset()
     path = root / "box" / "000002" / ds.POINTCLOUD  # the test instance
     pts = np.full((50, 3), np.nan) if cloud == "nan" else np.zeros((0, 3))
@@ -181,19 +308,46 @@ def test_bad_point_cloud_at_train_reconstruct_eval(copy_dataset, trained: Path, 
     line = _error_line(capsys)
     assert str(path) in line and problem in line
     assert not (tmp_path / "run").exists()
-    assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--dataset", str(root),
-                 "--split", "test", "--out", str(tmp_path / "rec")]) == 1
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(trained / LAST),
+                "--dataset",
+                str(root),
+                "--split",
+                "test",
+                "--out",
+                str(tmp_path / "rec"),
+            ]
+        )
+        == 1
+    )
     line = _error_line(capsys)
     assert str(path) in line and problem in line
     assert not (tmp_path / "rec").exists()
-    assert main(["eval", "--checkpoint", str(trained / LAST), "--dataset", str(root),
-                 "--out", str(tmp_path / "eval")]) == 1
+    assert (
+        main(
+            [
+                "eval",
+                "--checkpoint",
+                str(trained / LAST),
+                "--dataset",
+                str(root),
+                "--out",
+                str(tmp_path / "eval"),
+            ]
+        )
+        == 1
+    )
     assert str(path) in _error_line(capsys)
     assert not (tmp_path / "eval").exists()
 
 
-def test_checkpoint_of_another_method_or_version(trained: Path, synthetic_dataset: Path,
-                                                 tmp_path: Path, capsys, tiny_onet_flags) -> None:
+def test_checkpoint_of_another_method_or_version(
+    trained: Path, synthetic_dataset: Path, tmp_path: Path, capsys, tiny_onet_flags
+) -> None:
     run = tmp_path / "run"
     doc = torch.load(trained / LAST, weights_only=True)
     save_checkpoint(run / LAST, {**doc, "method": "srn"})
@@ -202,33 +356,115 @@ def test_checkpoint_of_another_method_or_version(trained: Path, synthetic_datase
     line = _error_line(capsys)
     assert str(run / LAST) in line and "method 'srn', not 'onet'" in line
     assert sorted(p.name for p in run.iterdir()) == before
-    assert main(["reconstruct", "--checkpoint", str(run / LAST), "--method", "onet",
-                 "--instance", "box/000002", "--out", str(tmp_path / "rec")]) == 1
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(run / LAST),
+                "--method",
+                "onet",
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "rec"),
+            ]
+        )
+        == 1
+    )
     assert "method 'srn', not 'onet'" in _error_line(capsys)
     torch.save({**doc, "format_version": 7}, tmp_path / "future.pt")
-    assert main(["eval", "--checkpoint", str(tmp_path / "future.pt"), "--out",
-                 str(tmp_path / "eval")]) == 1
+    assert (
+        main(["eval", "--checkpoint", str(tmp_path / "future.pt"), "--out", str(tmp_path / "eval")])
+        == 1
+    )
     line = _error_line(capsys)
     assert "future.pt" in line and "format_version 7 is not supported" in line
     assert not (tmp_path / "rec").exists() and not (tmp_path / "eval").exists()
     # Without --method, an unregistered method name in the checkpoint is also a clear error.
-    assert main(["reconstruct", "--checkpoint", str(run / LAST), "--instance", "box/000002",
-                 "--out", str(tmp_path / "rec")]) == 1
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(run / LAST),
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "rec"),
+            ]
+        )
+        == 1
+    )
     assert "unknown method 'srn'" in _error_line(capsys)
 
 
 def test_bad_options(trained: Path, tmp_path: Path, capsys) -> None:
-    assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--instance", "box/000002",
-                 "--out", str(tmp_path / "r"), "-o", "nonsense=1"]) == 1
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(trained / LAST),
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "r"),
+                "-o",
+                "nonsense=1",
+            ]
+        )
+        == 1
+    )
     assert "'nonsense' is unknown: method 'onet' knows" in _error_line(capsys)
-    assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--instance", "box/000002",
-                 "--out", str(tmp_path / "r"), "-o", "threshold=high"]) == 1
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(trained / LAST),
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "r"),
+                "-o",
+                "threshold=high",
+            ]
+        )
+        == 1
+    )
     assert "not a valid float" in _error_line(capsys)
-    assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--instance", "nope/000000",
-                 "--out", str(tmp_path / "r")]) == 1
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(trained / LAST),
+                "--instance",
+                "nope/000000",
+                "--out",
+                str(tmp_path / "r"),
+            ]
+        )
+        == 1
+    )
     assert "no instance 'nope/000000'" in _error_line(capsys)
     if not torch.cuda.is_available():
-        assert main(["reconstruct", "--checkpoint", str(trained / LAST), "--device", "cuda",
-                     "--instance", "box/000002", "--out", str(tmp_path / "r")]) == 1
+        assert (
+            main(
+                [
+                    "reconstruct",
+                    "--checkpoint",
+                    str(trained / LAST),
+                    "--device",
+                    "cuda",
+                    "--instance",
+                    "box/000002",
+                    "--out",
+                    str(tmp_path / "r"),
+                ]
+            )
+            == 1
+        )
         assert "sees no CUDA device" in _error_line(capsys)
     assert not (tmp_path / "r").exists()

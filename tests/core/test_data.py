@@ -122,7 +122,9 @@ def test_posed_views(synthetic_dataset: Path) -> None:
     background = rgba[..., 3] == 0
     assert background.any() and (~background).any()
     np.testing.assert_array_equal(item["rgb"][background], 1.0)  # white where transparent
-    np.testing.assert_allclose(item["rgb"][~background], rgba[~background][:, :3] / 255.0, atol=1e-6)
+    np.testing.assert_allclose(
+        item["rgb"][~background], rgba[~background][:, :3] / 255.0, atol=1e-6
+    )
     few = PosedViewsDataset(d, "test", views=[0, 2])
     assert [it["view"] for it in few] == [0, 2]
     with pytest.raises(ds.DatasetError, match="has no view 99"):
@@ -134,8 +136,13 @@ def _write_cloud(root: Path, iid: str, points: np.ndarray) -> Path:
     normals = np.zeros_like(points)
     if len(points):
         normals[:, 2] = 1.0
-    np.savez(path, points=points.astype(np.float32), normals=normals.astype(np.float32),
-             loc=np.zeros(3, np.float32), scale=np.float32(1.0))
+    np.savez(
+        path,
+        points=points.astype(np.float32),
+        normals=normals.astype(np.float32),
+        loc=np.zeros(3, np.float32),
+        scale=np.float32(1.0),
+    )
     return path
 
 

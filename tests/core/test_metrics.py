@@ -105,8 +105,9 @@ def test_volumetric_iou_of_boxes(uniform_points: np.ndarray) -> None:
 
 
 def _box_mesh(lo: np.ndarray, hi: np.ndarray) -> trimesh.Trimesh:
-    return trimesh.creation.box(extents=hi - lo, transform=trimesh.transformations.
-                                translation_matrix((hi + lo) / 2))
+    return trimesh.creation.box(
+        extents=hi - lo, transform=trimesh.transformations.translation_matrix((hi + lo) / 2)
+    )
 
 
 @pytest.mark.parametrize("watertight", [True, False])

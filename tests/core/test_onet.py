@@ -169,7 +169,9 @@ def test_overfits_a_sphere() -> None:
     points = np.random.default_rng(0).uniform(-0.55, 0.55, size=(20_000, 3)).astype(np.float32)
     prob = occupancy(points)
     assert prob.shape == (20_000,) and prob.dtype == np.float32
-    iou = volumetric_iou(prob >= model.config.extraction.threshold, np.linalg.norm(points, axis=1) < RADIUS)
+    iou = volumetric_iou(
+        prob >= model.config.extraction.threshold, np.linalg.norm(points, axis=1) < RADIUS
+    )
     print(f"overfit sphere IoU {iou:.3f} after {steps} steps (train-batch IoU {stats['iou']:.3f})")
     assert iou > 0.9
     # The extraction path: a closed mesh of about the sphere's volume.

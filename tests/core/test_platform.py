@@ -60,19 +60,32 @@ class FlatColourSpec(MethodSpec):
         return FlatColour(config)
 
     def build_datasets(self, dataset, config, train):
-        return {"train": PosedViewsDataset(dataset, "train"), "val": PosedViewsDataset(dataset, "val")}
+        return {
+            "train": PosedViewsDataset(dataset, "train"),
+            "val": PosedViewsDataset(dataset, "val"),
+        }
 
     def validate(self, model, dataset, config, device):
         from core.metrics import psnr
 
         colour = model.colour.detach().cpu().numpy()
-        return {"psnr": float(np.mean([psnr(np.broadcast_to(colour, item["rgb"].shape), item["rgb"])
-                                       for item in (dataset[i] for i in range(len(dataset)))]))}
+        return {
+            "psnr": float(
+                np.mean(
+                    [
+                        psnr(np.broadcast_to(colour, item["rgb"].shape), item["rgb"])
+                        for item in (dataset[i] for i in range(len(dataset)))
+                    ]
+                )
+            )
+        }
 
     def reconstruct(self, model, instance, config, options, device):
         colour = np.clip(model.colour.detach().cpu().numpy(), 0, 1)
-        views = {f"{i:06d}": np.broadcast_to(colour, (v.height, v.width, 3)).copy()
-                 for i, v in enumerate(instance.views())}
+        views = {
+            f"{i:06d}": np.broadcast_to(colour, (v.height, v.width, 3)).copy()
+            for i, v in enumerate(instance.views())
+        }
         return Reconstruction(mesh=None, views=views, extras={"colour": colour.tolist()})
 
 
@@ -97,7 +110,9 @@ class MeanRadius(nn.Module):
 
 class SurfaceDataset(torch.utils.data.Dataset):
     def __init__(self, dataset: ds.Dataset, split: str) -> None:
-        self.clouds = [dataset.instance(i).load_pointcloud().points[:512] for i in dataset.split(split)]
+        self.clouds = [
+            dataset.instance(i).load_pointcloud().points[:512] for i in dataset.split(split)
+        ]
 
     def __len__(self) -> int:
         return len(self.clouds)
@@ -112,8 +127,14 @@ class MeanSphereSpec(MethodSpec):
     config_cls = SphereConfig
     val_metric = "radius_error"
     val_mode = "min"
-    train_defaults: ClassVar[dict[str, Any]] = {"optimizer": "sgd", "lr": 0.5, "batch_size": 2,
-                                                 "lr_schedule": "step", "lr_step": 3, "lr_gamma": 0.5}
+    train_defaults: ClassVar[dict[str, Any]] = {
+        "optimizer": "sgd",
+        "lr": 0.5,
+        "batch_size": 2,
+        "lr_schedule": "step",
+        "lr_step": 3,
+        "lr_gamma": 0.5,
+    }
     train_inputs = ("pointcloud",)
     reconstruct_inputs = ("pointcloud",)
     produces = ("mesh",)
@@ -135,21 +156,53 @@ class MeanSphereSpec(MethodSpec):
 
 
 def _train(method: str, dataset: Path, out: Path, *extra: str) -> int:
-    return main(["train", method, "--dataset", str(dataset), "--out", str(out), "--iterations", "6",
-                 "--validate-every", "3", "--checkpoint-every", "3", "--no-progress-bar", *extra])
+    return main(
+        [
+            "train",
+            method,
+            "--dataset",
+            str(dataset),
+            "--out",
+            str(out),
+            "--iterations",
+            "6",
+            "--validate-every",
+            "3",
+            "--checkpoint-every",
+            "3",
+            "--no-progress-bar",
+            *extra,
+        ]
+    )
 
 
-def test_an_image_only_method_trains_evaluates_and_bundles(synthetic_dataset: Path, tmp_path: Path,
-                                                           capsys) -> None:
-    assert _train("flat-colour-test", synthetic_dataset, tmp_path / "run", "--model.init", "0.2") == 0
+def test_an_image_only_method_trains_evaluates_and_bundles(
+    synthetic_dataset: Path, tmp_path: Path, capsys
+) -> None:
+    assert (
+        _train("flat-colour-test", synthetic_dataset, tmp_path / "run", "--model.init", "0.2") == 0
+    )
     capsys.readouterr()
     doc = torch.load(tmp_path / "run" / LAST, weights_only=True)
     assert doc["method_config"] == {"model": {"init": 0.2}}
     assert doc["train_config"]["lr"] == 0.05 and doc["train_config"]["optimizer"] == "adam"
     assert (tmp_path / "run" / BEST).is_file()  # selected on validation PSNR
 
-    assert main(["eval", "--checkpoint", str(tmp_path / "run" / BEST), "--split", "test",
-                 "--out", str(tmp_path / "eval"), "--bundles"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--checkpoint",
+                str(tmp_path / "run" / BEST),
+                "--split",
+                "test",
+                "--out",
+                str(tmp_path / "eval"),
+                "--bundles",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "PSNR (dB)" in out and "SSIM" in out and "Chamfer" not in out
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
@@ -160,8 +213,20 @@ def test_an_image_only_method_trains_evaluates_and_bundles(synthetic_dataset: Pa
     md = (tmp_path / "eval" / "metrics.md").read_text()
     assert "| instance | PSNR (dB) | SSIM |" in md
 
-    assert main(["reconstruct", "--checkpoint", str(tmp_path / "run" / BEST), "--instance",
-                 "box/000002", "--out", str(tmp_path / "bundle")]) == 0
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(tmp_path / "run" / BEST),
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "bundle"),
+            ]
+        )
+        == 0
+    )
     bundle = read_bundle(tmp_path / "bundle")
     assert bundle.mesh_path is None and not (tmp_path / "bundle" / "mesh.ply").exists()
     assert sorted(bundle.view_images()) == [f"{i:06d}" for i in range(6)]
@@ -180,10 +245,26 @@ def test_a_mesh_only_method_needs_no_occupancy(copy_dataset, tmp_path: Path, cap
     assert doc["train_config"]["lr_schedule"] == "step"
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["lr"] for r in log] == [0.5, 0.5, 0.5, 0.25, 0.25, 0.25]  # the step schedule
-    assert main(["reconstruct", "--checkpoint", str(tmp_path / "run" / LAST), "--instance",
-                 "box/000002", "--out", str(tmp_path / "bundle")]) == 0
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(tmp_path / "run" / LAST),
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "bundle"),
+            ]
+        )
+        == 0
+    )
     bundle = read_bundle(tmp_path / "bundle")
-    assert bundle.mesh_path.is_file() and "chamfer_l1" in bundle.metrics and "iou" not in bundle.metrics
+    assert (
+        bundle.mesh_path.is_file()
+        and "chamfer_l1" in bundle.metrics
+        and "iou" not in bundle.metrics
+    )
     pc = ds.read_pointcloud(data / "box" / "000002" / "pointcloud.npz")
     assert bundle.source["scale"] == pytest.approx(float(pc.scale))
     # ONet, which trains on points.npz, is refused on the same dataset before anything is written.
@@ -199,22 +280,41 @@ def test_reconstruct_checks_the_declared_inputs(copy_dataset, tmp_path: Path, ca
     assert _train("flat-colour-test", data, tmp_path / "run") == 0
     shutil.rmtree(data / "box" / "000002" / "rgb")
     capsys.readouterr()
-    assert main(["reconstruct", "--checkpoint", str(tmp_path / "run" / LAST), "--instance",
-                 "box/000002", "--out", str(tmp_path / "b")]) == 1
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--checkpoint",
+                str(tmp_path / "run" / LAST),
+                "--instance",
+                "box/000002",
+                "--out",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err
     assert "rgb/000000.png: file is missing" in err and not (tmp_path / "b").exists()
 
 
 def test_registration_checks_the_declarations() -> None:
     with pytest.raises(RegistryError, match=r"produces \['voxels'\] not in"):
+
         @register_method("bad-produces-test")
         class BadProduces(MethodSpec):
             produces = ("voxels",)
+
     with pytest.raises(RegistryError, match=r"train_inputs \['depth'\] not in"):
+
         @register_method("bad-inputs-test")
         class BadInputs(MethodSpec):
             train_inputs = ("depth",)
-    with pytest.raises(RegistryError, match=r"train_defaults \['gain'\] are not optimiser settings"):
+
+    with pytest.raises(
+        RegistryError, match=r"train_defaults \['gain'\] are not optimiser settings"
+    ):
+
         @register_method("bad-defaults-test")
         class BadDefaults(MethodSpec):
             train_defaults: ClassVar[dict[str, Any]] = {"gain": 2}

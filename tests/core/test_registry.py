@@ -30,13 +30,19 @@ def test_onet_is_registered_with_iou_model_selection() -> None:
     assert "onet" in registry.available_methods()
     assert spec.name == "onet" and spec.config_cls is ONetConfig
     assert (spec.val_metric, spec.val_mode) == ("iou", "max")
-    model = spec.build_model(registry.replace_paths(
-        ONetConfig(), {"model.c_dim": 8, "model.encoder_hidden": 8, "model.decoder_hidden": 8}))
+    model = spec.build_model(
+        registry.replace_paths(
+            ONetConfig(), {"model.c_dim": 8, "model.encoder_hidden": 8, "model.decoder_hidden": 8}
+        )
+    )
     assert isinstance(model, ONet)
     # The trainer takes the optimiser from the method's defaults (the paper's values).
     assert spec.train_defaults == {"optimizer": "adam", "lr": 1e-4, "batch_size": 64}
     assert (spec.train_inputs, spec.reconstruct_inputs, spec.produces) == (
-        ("points", "pointcloud"), ("pointcloud",), ("mesh",))
+        ("points", "pointcloud"),
+        ("pointcloud",),
+        ("mesh",),
+    )
 
 
 def test_unknown_method_lists_the_known_ones() -> None:
@@ -51,16 +57,19 @@ def test_register_rejects_bad_specs(monkeypatch) -> None:
         pass
 
     with pytest.raises(RegistryError, match="config_cls must be a dataclass"):
+
         @register_method("bad-config")
         class Bad(MethodSpec):
             config_cls = NotADataclass
 
     with pytest.raises(RegistryError, match="val_mode"):
+
         @register_method("bad-mode")
         class BadMode(MethodSpec):
             val_mode = "up"
 
     with pytest.raises(RegistryError, match="already registered"):
+
         @register_method("onet")
         class Impostor(MethodSpec):
             pass
@@ -149,8 +158,9 @@ def fake_methods_package(tmp_path: Path, monkeypatch) -> str:
             del sys.modules[name]
 
 
-def test_a_new_module_plugs_into_trainer_and_cli(fake_methods_package: str, synthetic_dataset: Path,
-                                                 tmp_path: Path, capsys) -> None:
+def test_a_new_module_plugs_into_trainer_and_cli(
+    fake_methods_package: str, synthetic_dataset: Path, tmp_path: Path, capsys
+) -> None:
     from core.checkpoint import LAST, load_checkpoint
     from core.cli import main
 
@@ -160,36 +170,79 @@ def test_a_new_module_plugs_into_trainer_and_cli(fake_methods_package: str, synt
     # asked for by name, a broken module is reported with its error (not argparse's "invalid choice")
     assert main(["train", "halfdone", "--dataset", str(synthetic_dataset)]) == 1
     err = capsys.readouterr().err
-    assert "method 'halfdone': its module fake_methods_pkg.halfdone failed to import: " \
-           "ModuleNotFoundError: No module named 'a_module_that_does_not_exist'" in err
+    assert (
+        "method 'halfdone': its module fake_methods_pkg.halfdone failed to import: "
+        "ModuleNotFoundError: No module named 'a_module_that_does_not_exist'" in err
+    )
     out = tmp_path / "run"
-    rc = main(["train", "fake-discovered", "--dataset", str(synthetic_dataset), "--out", str(out),
-               "--iterations", "6", "--gain", "2.5", "--no-progress-bar"])
+    rc = main(
+        [
+            "train",
+            "fake-discovered",
+            "--dataset",
+            str(synthetic_dataset),
+            "--out",
+            str(out),
+            "--iterations",
+            "6",
+            "--gain",
+            "2.5",
+            "--no-progress-bar",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     doc = load_checkpoint(out / LAST, method="fake-discovered")
     assert doc["method_config"] == {"gain": 2.5}
     assert (doc["train_config"]["lr"], doc["train_config"]["batch_size"]) == (0.05, 2)
     assert doc["iteration"] == 6
-    rc = main(["reconstruct", "--checkpoint", str(out / LAST), "--instance", "box/000002",
-               "--out", str(tmp_path / "bundle"), "--no-metrics"])
+    rc = main(
+        [
+            "reconstruct",
+            "--checkpoint",
+            str(out / LAST),
+            "--instance",
+            "box/000002",
+            "--out",
+            str(tmp_path / "bundle"),
+            "--no-metrics",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     bundle = json.loads((tmp_path / "bundle" / "bundle.json").read_text())
     assert bundle["method"] == "fake-discovered" and bundle["reconstruction"] == {"fake": True}
 
 
 def test_import_core_stays_cheap() -> None:
-    code = ("import sys, core, core.registry, core.cli, core.device; "
-            "print(sorted(m for m in ('torch', 'bpy', 'matplotlib', 'trimesh') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                         timeout=60, check=True)
+    code = (
+        "import sys, core, core.registry, core.cli, core.device; "
+        "print(sorted(m for m in ('torch', 'bpy', 'matplotlib', 'trimesh') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     assert out.stdout.strip() == "[]"
 
 
 def test_help_of_every_command() -> None:
-    for argv, needle in ((["--help"], "reconstruct"), (["train", "onet", "--help"], "--model.c-dim"),
-                         (["reconstruct", "--help"], "--instance"), (["eval", "--help"], "F-score"),
-                         (["export", "--help"], "--max-faces"), (["train", "--help"], "onet")):
-        proc = subprocess.run([sys.executable, "-m", "core", *argv], cwd=ROOT, capture_output=True,
-                              text=True, timeout=60)
+    for argv, needle in (
+        (["--help"], "reconstruct"),
+        (["train", "onet", "--help"], "--model.c-dim"),
+        (["reconstruct", "--help"], "--instance"),
+        (["eval", "--help"], "F-score"),
+        (["export", "--help"], "--max-faces"),
+        (["train", "--help"], "onet"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "core", *argv],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert proc.returncode == 0, (argv, proc.stderr)
         assert needle in proc.stdout, (argv, proc.stdout[:500])

@@ -113,8 +113,9 @@ def _views(synth, mesh, n: int, elevation: float, phase: float, size: int = 80) 
 def _heldout_psnr(uvmesh, texture, views: list[ViewImage]) -> list[float]:
     out = []
     for v in views:
-        img, mask = render_textured(uvmesh.vertices, uvmesh.faces, uvmesh.uv, texture, v.K, v.c2w,
-                                    v.width, v.height)
+        img, mask = render_textured(
+            uvmesh.vertices, uvmesh.faces, uvmesh.uv, texture, v.K, v.c2w, v.width, v.height
+        )
         fg = mask & (v.rgba[..., 3] > 0)
         assert fg.sum() > 0.1 * fg.size
         out.append(psnr(img[fg], v.rgba[..., :3][fg]))  # foreground only: no free background
@@ -122,8 +123,11 @@ def _heldout_psnr(uvmesh, texture, views: list[ViewImage]) -> list[float]:
 
 
 def test_baked_ground_truth_reproduces_held_out_views(synth, box_world) -> None:
-    train = (_views(synth, box_world, 8, 0.5, 0.0) + _views(synth, box_world, 8, -0.3, 0.4)
-             + _views(synth, box_world, 3, 2.5, 0.1))
+    train = (
+        _views(synth, box_world, 8, 0.5, 0.0)
+        + _views(synth, box_world, 8, -0.3, 0.4)
+        + _views(synth, box_world, 3, 2.5, 0.1)
+    )
     held_out = _views(synth, box_world, 3, 0.1, 0.9)  # azimuths and elevation not in train
     tm = texture_mesh(box_world.vertices, box_world.faces, train, max_faces=5000, size=256)
     assert tm.bake.stats["coverage"] > 0.99
@@ -158,8 +162,17 @@ def test_vertex_colours_bake_the_known_field(synth, box_world) -> None:
     want = synth.colour_field((box_world.vertices - LOC) / SCALE)
     assert np.abs(colours - want).mean() < 0.02, np.abs(colours - want).mean()
     v = train[0]
-    rgba = render_vertex_colours_rgba(box_world.vertices, box_world.faces, colours, v.K, v.c2w,
-                                      v.width, v.height, supersample=2, filter_width=1.5)
+    rgba = render_vertex_colours_rgba(
+        box_world.vertices,
+        box_world.faces,
+        colours,
+        v.K,
+        v.c2w,
+        v.width,
+        v.height,
+        supersample=2,
+        filter_width=1.5,
+    )
     inside = (v.rgba[..., 3] > 0.99) & (rgba[..., 3] > 0.99)
     assert inside.sum() > 0.1 * inside.size
     assert psnr(rgba[..., :3][inside], v.rgba[..., :3][inside]) > 30.0
@@ -186,8 +199,12 @@ def test_glb_and_obj_carry_the_texture_the_right_way_up(synth, box_world, tmp_pa
     train = _views(synth, box_world, 8, 0.5, 0.0) + _views(synth, box_world, 8, -0.3, 0.4)
     tm = texture_mesh(box_world.vertices, box_world.faces, train, max_faces=5000, size=128)
     files = write_textured(tm.mesh, tm.bake.texture, tmp_path)
-    assert files == {"mesh_glb": "mesh.glb", "mesh_obj": "mesh.obj", "mesh_mtl": "mesh.mtl",
-                     "texture": "texture.png"}
+    assert files == {
+        "mesh_glb": "mesh.glb",
+        "mesh_obj": "mesh.obj",
+        "mesh_mtl": "mesh.mtl",
+        "texture": "texture.png",
+    }
     # Face centroids: their true colour, against the colour the reloaded files assign there.
     rng = np.random.default_rng(0)
     picks = rng.choice(len(tm.mesh.faces), 200, replace=False)
@@ -206,7 +223,9 @@ def test_glb_and_obj_carry_the_texture_the_right_way_up(synth, box_world, tmp_pa
     assert len(glb.faces) == len(tm.mesh.faces)
     # glTF is +Y up; trimesh loads it as written (no axis change for meshes without a node
     # transform), so vertex positions are the world coordinates we wrote.
-    np.testing.assert_allclose(np.sort(glb.vertices, axis=0), np.sort(tm.mesh.vertices, axis=0), atol=1e-5)
+    np.testing.assert_allclose(
+        np.sort(glb.vertices, axis=0), np.sort(tm.mesh.vertices, axis=0), atol=1e-5
+    )
     check(glb)
     obj = trimesh.load(tmp_path / "mesh.obj", force="mesh", process=False)
     check(obj)
@@ -220,8 +239,14 @@ def test_glb_and_obj_carry_the_texture_the_right_way_up(synth, box_world, tmp_pa
 #: mug with a noise texture, default lighting (randomised lights put glossy highlights of small
 #: suns into some views, which no view-independent texture reproduces: see bench_texture.py).
 REAL = [("chair", 3, "checker"), ("mug", 2, "noise")]
-REAL_SETTINGS = {"views": 24, "resolution": 96, "samples": 16, "randomize_lights": False,
-                 "n_points": 2000, "n_surface": 5000}
+REAL_SETTINGS = {
+    "views": 24,
+    "resolution": 96,
+    "samples": 16,
+    "randomize_lights": False,
+    "n_points": 2000,
+    "n_surface": 5000,
+}
 HOLDOUT = 6  # views 5, 11, 17, 23 of the 24 on the sphere sampler are held out
 
 RENDER_SCRIPT = """
@@ -238,12 +263,20 @@ def real_instances(tmp_path_factory) -> list[Instance]:
     """Small real instances rendered by datagen with Cycles, in a subprocess (bpy stays out of
     this torch process)."""
     # Pinned against real Cycles renders: this must run, so a venv without bpy fails here.
-    assert importlib.util.find_spec("bpy") is not None, "bpy is not installed in the torch-side venv"
+    assert importlib.util.find_spec("bpy") is not None, (
+        "bpy is not installed in the torch-side venv"
+    )
     root = tmp_path_factory.mktemp("real")
     jobs = [(c, seed, tex, REAL_SETTINGS, str(root / c / f"{c}_{seed}")) for c, seed, tex in REAL]
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    r = subprocess.run([sys.executable, "-c", RENDER_SCRIPT, json.dumps(jobs)], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", RENDER_SCRIPT, json.dumps(jobs)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     return [Instance(Path(out), f"{c}/{Path(out).name}") for c, _, _, _, out in jobs]
 
@@ -266,16 +299,26 @@ def test_blackman_harris_taps_are_cycles_filter() -> None:
 def _score(tm, view: ViewImage, **render) -> tuple[float, float]:
     """(whole-image, foreground) PSNR of a re-render against the view's image on white.
     Foreground: the pixels the object fully covers in the dataset's image (alpha 1)."""
-    img, _ = render_textured(tm.vertices, tm.faces, tm.uv, tm.texture, view.K, view.c2w,
-                             view.width, view.height, **render)
+    img, _ = render_textured(
+        tm.vertices,
+        tm.faces,
+        tm.uv,
+        tm.texture,
+        view.K,
+        view.c2w,
+        view.width,
+        view.height,
+        **render,
+    )
     gt = composite(np.round(view.rgba * 255).astype(np.uint8))
     fg = view.rgba[..., 3] > 0.99
     assert fg.sum() > 0.05 * fg.size
     return psnr(img, gt), psnr(img[fg], gt[fg])
 
 
-def test_baked_ground_truth_reproduces_held_out_cycles_views(real_instances, capsys,
-                                                              record_property) -> None:
+def test_baked_ground_truth_reproduces_held_out_cycles_views(
+    real_instances, capsys, record_property
+) -> None:
     from types import SimpleNamespace
 
     lines, results = [], {}
@@ -291,21 +334,30 @@ def test_baked_ground_truth_reproduces_held_out_cycles_views(real_instances, cap
         assert tm.bake.stats["coverage"] > 0.8, tm.bake.stats  # undersides no view saw: filled
         width = view_filter_width(inst)
         assert width == 1.5  # datagen's image pass: Blackman-Harris 1.5
-        baked = SimpleNamespace(vertices=tm.mesh.vertices, faces=tm.mesh.faces, uv=tm.mesh.uv,
-                                texture=tm.bake.texture)
-        no_depth = SimpleNamespace(**{**vars(baked), "texture": bake_texture(
-            tm.mesh, train, size=512, depth_tolerance_px=1e9).texture})
+        baked = SimpleNamespace(
+            vertices=tm.mesh.vertices, faces=tm.mesh.faces, uv=tm.mesh.uv, texture=tm.bake.texture
+        )
+        no_depth = SimpleNamespace(
+            **{
+                **vars(baked),
+                "texture": bake_texture(tm.mesh, train, size=512, depth_tolerance_px=1e9).texture,
+            }
+        )
         rows = []
         for i, v in held:
             whole, fg = _score(baked, v, supersample=4, filter_width=width)
             aliased, _ = _score(baked, v)  # one sample per pixel, as before
             _, fg_no_depth = _score(no_depth, v, supersample=4, filter_width=width)
             rows.append((i, whole, fg, aliased, fg_no_depth))
-            lines.append(f"{inst.id} view {i:2d}: whole {whole:5.2f} dB, foreground {fg:5.2f} dB "
-                         f"(aliased re-render: whole {aliased:5.2f}; no depth test: foreground "
-                         f"{fg_no_depth:5.2f})")
+            lines.append(
+                f"{inst.id} view {i:2d}: whole {whole:5.2f} dB, foreground {fg:5.2f} dB "
+                f"(aliased re-render: whole {aliased:5.2f}; no depth test: foreground "
+                f"{fg_no_depth:5.2f})"
+            )
         results[inst.id] = rows
-        record_property(f"psnr_{inst.id}", [(i, round(w, 2), round(f, 2)) for i, w, f, _, _ in rows])
+        record_property(
+            f"psnr_{inst.id}", [(i, round(w, 2), round(f, 2)) for i, w, f, _, _ in rows]
+        )
     with capsys.disabled():
         print("\nheld-out PSNR, textured ground truth vs Cycles (20 views baked, 4 held out):")
         print("\n".join("  " + line for line in lines))

@@ -26,10 +26,19 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _train(dataset: ds.Dataset, out: Path, config, iterations: int, **kw) -> Trainer:
-    base = {"validate_every": 4, "checkpoint_every": 4, "log_every": 2, "val_points": 500,
-            "progress_bar": False, "lr": 1e-3, "batch_size": 2}
+    base = {
+        "validate_every": 4,
+        "checkpoint_every": 4,
+        "log_every": 2,
+        "val_points": 500,
+        "progress_bar": False,
+        "lr": 1e-3,
+        "batch_size": 2,
+    }
     base.update(kw)
-    trainer = Trainer("onet", dataset, TrainConfig(iterations=iterations, out=str(out), **base), config)
+    trainer = Trainer(
+        "onet", dataset, TrainConfig(iterations=iterations, out=str(out), **base), config
+    )
     trainer.fit()
     return trainer
 
@@ -40,13 +49,15 @@ def _assert_same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -
     assert not different, f"tensors differ after resume: {different[:5]}"
 
 
-def test_resume_reaches_the_uninterrupted_state(synthetic_dataset: Path, tmp_path: Path,
-                                                tiny_onet_config) -> None:
+def test_resume_reaches_the_uninterrupted_state(
+    synthetic_dataset: Path, tmp_path: Path, tiny_onet_config
+) -> None:
     d = ds.Dataset(synthetic_dataset)
     straight = _train(d, tmp_path / "straight", tiny_onet_config, 8)
     half = _train(d, tmp_path / "half", tiny_onet_config, 4)
-    assert not all(torch.equal(v, straight.model.state_dict()[k])
-                   for k, v in half.model.state_dict().items())
+    assert not all(
+        torch.equal(v, straight.model.state_dict()[k]) for k, v in half.model.state_dict().items()
+    )
     torch.rand(10)  # move the global RNG: resume must restore it from the checkpoint
     resumed = Trainer.resume(tmp_path / "half" / ck.LAST, d, {"iterations": 8})
     assert resumed.iteration == 4
@@ -57,24 +68,51 @@ def test_resume_reaches_the_uninterrupted_state(synthetic_dataset: Path, tmp_pat
     assert all(torch.equal(sa[k]["exp_avg_sq"], sb[k]["exp_avg_sq"]) for k in sa)
 
     def strip(path: Path) -> list[dict]:
-        return [{k: v for k, v in json.loads(line).items() if k != "time"}
-                for line in path.read_text().splitlines()]
+        return [
+            {k: v for k, v in json.loads(line).items() if k != "time"}
+            for line in path.read_text().splitlines()
+        ]
 
     assert strip(tmp_path / "straight" / "log.jsonl") == strip(tmp_path / "half" / "log.jsonl")
 
 
-def test_sigkill_after_checkpoint_then_resume_matches(synthetic_dataset: Path, tmp_path: Path,
-                                                      tiny_onet_flags: list[str], synth) -> None:
+def test_sigkill_after_checkpoint_then_resume_matches(
+    synthetic_dataset: Path, tmp_path: Path, tiny_onet_flags: list[str], synth
+) -> None:
     """A real kill: the training process SIGKILLs itself right after writing its checkpoint at
     iteration 4 (and after logging steps 5.. would have been lost), then --resume runs to 8."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    common = [sys.executable, "-m", "core", "train", "onet", "--dataset", str(synthetic_dataset),
-              "--iterations", "8", "--checkpoint-every", "4", "--validate-every", "4",
-              "--log-every", "1", "--val-points", "500", "--threads", "1", "--no-progress-bar",
-              *tiny_onet_flags]
+    common = [
+        sys.executable,
+        "-m",
+        "core",
+        "train",
+        "onet",
+        "--dataset",
+        str(synthetic_dataset),
+        "--iterations",
+        "8",
+        "--checkpoint-every",
+        "4",
+        "--validate-every",
+        "4",
+        "--log-every",
+        "1",
+        "--val-points",
+        "500",
+        "--threads",
+        "1",
+        "--no-progress-bar",
+        *tiny_onet_flags,
+    ]
     run = lambda out, extra=(), e=env: subprocess.run(  # noqa: E731
-        [*common, "--out", str(out), *extra], env=e, cwd=ROOT, capture_output=True, text=True,
-        timeout=120)
+        [*common, "--out", str(out), *extra],
+        env=e,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     killed = run(tmp_path / "killed", e={**env, KILL_ENV: "4"})
     assert killed.returncode == -9, killed.stderr
     doc = ck.load_checkpoint(tmp_path / "killed" / ck.LAST)
@@ -88,17 +126,27 @@ def test_sigkill_after_checkpoint_then_resume_matches(synthetic_dataset: Path, t
     assert (tmp_path / "killed" / "notes.txt").read_bytes() == b"mine\n"
     # The uninterrupted run, in this process (one thread, as the subprocesses).
     d = ds.Dataset(synthetic_dataset)
-    _train(d, tmp_path / "straight", replace_paths(ONetConfig(), synth.TINY_ONET), 8, log_every=1, threads=1)
+    _train(
+        d,
+        tmp_path / "straight",
+        replace_paths(ONetConfig(), synth.TINY_ONET),
+        8,
+        log_every=1,
+        threads=1,
+    )
     a = ck.load_checkpoint(tmp_path / "straight" / ck.LAST)
     b = ck.load_checkpoint(tmp_path / "killed" / ck.LAST)
     assert a["iteration"] == b["iteration"] == 8
     _assert_same_state(a["model"], b["model"])
-    log = [json.loads(line) for line in (tmp_path / "killed" / "log.jsonl").read_text().splitlines()]
+    log = [
+        json.loads(line) for line in (tmp_path / "killed" / "log.jsonl").read_text().splitlines()
+    ]
     assert [r["iteration"] for r in log] == list(range(1, 9))
 
 
-def test_checkpoint_holds_plain_data_and_loads_weights_only(synthetic_dataset: Path, tmp_path: Path,
-                                                            tiny_onet_config) -> None:
+def test_checkpoint_holds_plain_data_and_loads_weights_only(
+    synthetic_dataset: Path, tmp_path: Path, tiny_onet_config
+) -> None:
     d = ds.Dataset(synthetic_dataset)
     _train(d, tmp_path / "run", tiny_onet_config, 4)
     doc = torch.load(tmp_path / "run" / ck.LAST, weights_only=True)  # raises on foreign objects
@@ -122,8 +170,9 @@ def test_checkpoint_holds_plain_data_and_loads_weights_only(synthetic_dataset: P
 
 def test_torn_write_keeps_the_previous_checkpoint(tmp_path: Path, monkeypatch) -> None:
     path = tmp_path / ck.LAST
-    ck.save_checkpoint(path, {"method": "x", "iteration": 1, "model": {}, "train_config": {},
-                              "method_config": {}})
+    ck.save_checkpoint(
+        path, {"method": "x", "iteration": 1, "model": {}, "train_config": {}, "method_config": {}}
+    )
 
     def explode(obj, f, *a, **k):
         f.write(b"partial")
@@ -131,8 +180,10 @@ def test_torn_write_keeps_the_previous_checkpoint(tmp_path: Path, monkeypatch) -
 
     monkeypatch.setattr(torch, "save", explode)
     with pytest.raises(KeyboardInterrupt):
-        ck.save_checkpoint(path, {"method": "x", "iteration": 2, "model": {}, "train_config": {},
-                                  "method_config": {}})
+        ck.save_checkpoint(
+            path,
+            {"method": "x", "iteration": 2, "model": {}, "train_config": {}, "method_config": {}},
+        )
     monkeypatch.undo()
     assert ck.load_checkpoint(path)["iteration"] == 1
     assert [p.name for p in tmp_path.iterdir()] == [ck.LAST]
@@ -155,16 +206,25 @@ def test_load_checkpoint_rejects_other_methods_versions_and_junk(tmp_path: Path)
         ck.load_checkpoint(tmp_path / "d.pt")
 
     # Any pickled object that is not a tensor or plain container (here a Fraction).
-    torch.save({**good, "format": ck.CHECKPOINT_FORMAT, "format_version": 1, "x": Fraction(1, 3)},
-               tmp_path / "e.pt")
+    torch.save(
+        {**good, "format": ck.CHECKPOINT_FORMAT, "format_version": 1, "x": Fraction(1, 3)},
+        tmp_path / "e.pt",
+    )
     with pytest.raises(ck.CheckpointError, match="not a readable checkpoint"):
         ck.load_checkpoint(tmp_path / "e.pt")  # weights_only refuses pickled objects
 
 
 def test_log_curve_and_learning(synthetic_dataset: Path, tmp_path: Path, tiny_onet_config) -> None:
     d = ds.Dataset(synthetic_dataset)
-    trainer = _train(d, tmp_path / "run", tiny_onet_config, 40, validate_every=20,
-                     checkpoint_every=20, log_every=5)
+    trainer = _train(
+        d,
+        tmp_path / "run",
+        tiny_onet_config,
+        40,
+        validate_every=20,
+        checkpoint_every=20,
+        log_every=5,
+    )
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in log] == list(range(5, 41, 5))
     for r in log:
@@ -177,12 +237,16 @@ def test_log_curve_and_learning(synthetic_dataset: Path, tmp_path: Path, tiny_on
     png = (tmp_path / "run" / "training_curve.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["method"] == "onet" and config["method_config"]["model"]["c_dim"] == tiny_onet_config.model.c_dim
+    assert (
+        config["method"] == "onet"
+        and config["method_config"]["model"]["c_dim"] == tiny_onet_config.model.c_dim
+    )
     assert trainer.best["value"] == max(r["val_iou"] for r in log if "val_iou" in r)
 
 
-def test_busy_out_dir_and_changed_settings_on_resume(synthetic_dataset: Path, tmp_path: Path,
-                                                     tiny_onet_config) -> None:
+def test_busy_out_dir_and_changed_settings_on_resume(
+    synthetic_dataset: Path, tmp_path: Path, tiny_onet_config
+) -> None:
     d = ds.Dataset(synthetic_dataset)
     _train(d, tmp_path / "run", tiny_onet_config, 2)
     with pytest.raises(TrainingError, match="already lives here"):
@@ -229,8 +293,10 @@ class ScriptedSpec(MethodSpec):
         return Scripted(config)
 
     def build_datasets(self, dataset, config, train):
-        return {"train": OccupancyDataset(dataset, "train", n_points=8, n_inputs=4),
-                "val": OccupancyDataset(dataset, "val", n_points=8, n_inputs=4)}
+        return {
+            "train": OccupancyDataset(dataset, "train", n_points=8, n_inputs=4),
+            "val": OccupancyDataset(dataset, "val", n_points=8, n_inputs=4),
+        }
 
     def validate(self, model, dataset, config, device):
         return {"score": -abs(int(model.steps) - config.peak)}
@@ -238,9 +304,18 @@ class ScriptedSpec(MethodSpec):
 
 def test_model_selection_keeps_the_best_validation(synthetic_dataset: Path, tmp_path: Path) -> None:
     d = ds.Dataset(synthetic_dataset)
-    t = Trainer("scripted-test", d, TrainConfig(iterations=10, validate_every=2, checkpoint_every=5,
-                                                out=str(tmp_path), progress_bar=False),
-                ScriptedConfig(peak=6))
+    t = Trainer(
+        "scripted-test",
+        d,
+        TrainConfig(
+            iterations=10,
+            validate_every=2,
+            checkpoint_every=5,
+            out=str(tmp_path),
+            progress_bar=False,
+        ),
+        ScriptedConfig(peak=6),
+    )
     summary = t.fit()
     assert summary["best"] == {"metric": "score", "mode": "max", "value": 0.0, "iteration": 6}
     best = ck.load_checkpoint(tmp_path / ck.BEST, method="scripted-test")
@@ -248,14 +323,22 @@ def test_model_selection_keeps_the_best_validation(synthetic_dataset: Path, tmp_
     last = ck.load_checkpoint(tmp_path / ck.LAST)
     assert last["iteration"] == 10 and last["best"]["iteration"] == 6
     # the optimiser settings come from the method's train_defaults, resolved into the train config
-    assert (t.train_config.optimizer, t.train_config.lr, t.train_config.batch_size) == ("sgd", 0.1, 2)
+    assert (t.train_config.optimizer, t.train_config.lr, t.train_config.batch_size) == (
+        "sgd",
+        0.1,
+        2,
+    )
     assert isinstance(t.optimizer, torch.optim.SGD) and last["train_config"]["lr"] == 0.1
 
 
 def test_non_finite_loss_stops_training(synthetic_dataset: Path, tmp_path: Path) -> None:
     d = ds.Dataset(synthetic_dataset)
-    t = Trainer("scripted-test", d, TrainConfig(iterations=5, out=str(tmp_path), progress_bar=False),
-                ScriptedConfig())
+    t = Trainer(
+        "scripted-test",
+        d,
+        TrainConfig(iterations=5, out=str(tmp_path), progress_bar=False),
+        ScriptedConfig(),
+    )
     with torch.no_grad():
         t.model.w.fill_(float("nan"))
     with pytest.raises(TrainingError, match="loss became nan at iteration 1"):
@@ -265,9 +348,18 @@ def test_non_finite_loss_stops_training(synthetic_dataset: Path, tmp_path: Path)
 
 def test_time_budget_stops_with_a_checkpoint(synthetic_dataset: Path, tmp_path: Path) -> None:
     d = ds.Dataset(synthetic_dataset)
-    t = Trainer("scripted-test", d, TrainConfig(iterations=1000, max_seconds=1e-9, out=str(tmp_path),
-                                                progress_bar=False, validate_every=0),
-                ScriptedConfig())
+    t = Trainer(
+        "scripted-test",
+        d,
+        TrainConfig(
+            iterations=1000,
+            max_seconds=1e-9,
+            out=str(tmp_path),
+            progress_bar=False,
+            validate_every=0,
+        ),
+        ScriptedConfig(),
+    )
     summary = t.fit()
     assert summary["iterations"] == 1  # one step, then the (tiny) budget is spent
     assert ck.load_checkpoint(tmp_path / ck.LAST)["iteration"] == 1

@@ -52,7 +52,9 @@ def random_blender_camera(rng) -> cv.BlenderCamera:
 
 def random_pose(rng) -> np.ndarray:
     eye = rng.uniform(-4, 4, 3)
-    return cv.look_at(eye, rng.uniform(-0.5, 0.5, 3), up=(0, 0, 1) if rng.random() < 0.8 else (0, 1, 0))
+    return cv.look_at(
+        eye, rng.uniform(-0.5, 0.5, 3), up=(0, 0, 1) if rng.random() < 0.8 else (0, 1, 0)
+    )
 
 
 def test_blender_to_K_matches_world_to_camera_view(scene) -> None:

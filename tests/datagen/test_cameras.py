@@ -17,7 +17,9 @@ def _elevation(c2w: np.ndarray, target) -> float:
 
 @pytest.mark.parametrize("sampler", CAMERA_SAMPLERS)
 def test_cameras_look_at_target_and_stay_in_range(sampler) -> None:
-    settings = RenderSettings(views=40, resolution=W, sampler=sampler, distance=(1.5, 2.5), elevation=(-20.0, 60.0))
+    settings = RenderSettings(
+        views=40, resolution=W, sampler=sampler, distance=(1.5, 2.5), elevation=(-20.0, 60.0)
+    )
     target = np.array([0.3, -0.2, 0.1])
     poses = C.sample_cameras(settings, np.random.default_rng(3), target=target)
     K = C.intrinsics(settings)
@@ -65,7 +67,9 @@ def test_hemisphere_never_below_target() -> None:
     assert z.min() >= 0.25
     assert z.max() > 1.5  # reaches high elevations too
     with pytest.raises(ValueError):
-        C.sample_cameras(RenderSettings(sampler="hemisphere", elevation=(-60.0, -10.0)), np.random.default_rng(0))
+        C.sample_cameras(
+            RenderSettings(sampler="hemisphere", elevation=(-60.0, -10.0)), np.random.default_rng(0)
+        )
 
 
 def _min_pairwise_angle(poses) -> float:
@@ -83,19 +87,25 @@ def test_fibonacci_is_well_spread() -> None:
     # large fraction of it, while uniform random points clump (min angle shrinks like 1/n).
     ideal = np.degrees(np.sqrt(4 * np.pi / n))
     assert fib > 0.5 * ideal, (fib, ideal)
-    rand = _min_pairwise_angle(C.sample_cameras(RenderSettings(views=n, elevation=(-90.0, 90.0)), np.random.default_rng(0)))
+    rand = _min_pairwise_angle(
+        C.sample_cameras(RenderSettings(views=n, elevation=(-90.0, 90.0)), np.random.default_rng(0))
+    )
     assert fib > 2 * rand
 
 
 def test_spiral_goes_pole_to_pole_and_turns() -> None:
     n = 61
-    s = RenderSettings(views=n, sampler="spiral", elevation=(-90.0, 90.0), spiral_turns=3.0, distance=(2.0, 2.0))
+    s = RenderSettings(
+        views=n, sampler="spiral", elevation=(-90.0, 90.0), spiral_turns=3.0, distance=(2.0, 2.0)
+    )
     poses = C.sample_cameras(s, np.random.default_rng(0))
     el = np.array([_elevation(p, (0, 0, 0)) for p in poses])
     np.testing.assert_allclose(el[[0, -1]], [90.0, -90.0], atol=1e-6)
     assert np.all(np.diff(el) < 0)  # monotone from the top pole to the bottom one
     az = np.unwrap(np.array([np.arctan2(p[1, 3], p[0, 3]) for p in poses[1:-1]]))
-    np.testing.assert_allclose(abs(az[-1] - az[0]) / (2 * np.pi), 3.0 * (n - 3) / (n - 1), atol=1e-6)
+    np.testing.assert_allclose(
+        abs(az[-1] - az[0]) / (2 * np.pi), 3.0 * (n - 3) / (n - 1), atol=1e-6
+    )
     # the spiral's directions do not depend on the generator
     other = C.sample_cameras(s, np.random.default_rng(99))
     np.testing.assert_allclose(np.array(poses), np.array(other), atol=1e-12)
@@ -162,7 +172,9 @@ def test_bad_ranges_rejected() -> None:
 @pytest.mark.parametrize("sampler", CAMERA_SAMPLERS)
 def test_azimuth_range_and_min_elevation(sampler) -> None:
     s = RenderSettings(views=50, sampler=sampler, elevation=(-40.0, 70.0))
-    poses = C.sample_cameras(s, np.random.default_rng(2), azimuth=(-135.0, -45.0), min_elevation=10.0)
+    poses = C.sample_cameras(
+        s, np.random.default_rng(2), azimuth=(-135.0, -45.0), min_elevation=10.0
+    )
     az = np.array([np.degrees(np.arctan2(p[1, 3], p[0, 3])) for p in poses])
     el = np.array([_elevation(p, (0, 0, 0)) for p in poses])
     assert az.min() >= -135.0 - 1e-6 and az.max() <= -45.0 + 1e-6

@@ -22,20 +22,35 @@ from datagen.settings import RenderSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 ENTRY = ROOT / "datagen" / "blender" / "entry.py"
-TINY = ["--views", "2", "--resolution", "32", "--samples", "4", "--points", "2000",
-        "--surface-points", "2000"]
+TINY = [
+    "--views",
+    "2",
+    "--resolution",
+    "32",
+    "--samples",
+    "4",
+    "--points",
+    "2000",
+    "--surface-points",
+    "2000",
+]
 JOB = ["--classes", "chair,mug", "--instances", "1", "--rooms", "1", "--seed", "11", *TINY]
 
 
 def _env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")
+    }
     env["PYTHONPATH"] = str(ROOT)
     return env
 
 
 def run(*cmd: str, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run(list(cmd), cwd=ROOT, env=_env(), capture_output=True, text=True,
-                          timeout=timeout, **kw)
+    return subprocess.run(
+        list(cmd), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout, **kw
+    )
 
 
 def bpy_version() -> str:
@@ -91,8 +106,24 @@ def test_rerun_of_a_complete_dataset_renders_nothing(dataset: Path) -> None:
 
 def test_dry_run_lists_ids_and_seeds_and_writes_nothing(tmp_path: Path, capsys) -> None:
     out = tmp_path / "ds"
-    assert cli.main(["render", str(out), "--classes", "mug,chair", "--instances", "2", "--rooms", "1",
-                     "--shard", "2/2", "--dry-run"]) == 0
+    assert (
+        cli.main(
+            [
+                "render",
+                str(out),
+                "--classes",
+                "mug,chair",
+                "--instances",
+                "2",
+                "--rooms",
+                "1",
+                "--shard",
+                "2/2",
+                "--dry-run",
+            ]
+        )
+        == 0
+    )
     lines = capsys.readouterr().out.split()
     assert lines[0::2] == ["chair/000001", "mug/000001"]  # every 2nd of the sorted plan
     assert all(s.isdigit() for s in lines[1::2])
@@ -100,12 +131,32 @@ def test_dry_run_lists_ids_and_seeds_and_writes_nothing(tmp_path: Path, capsys) 
 
 
 def test_export_and_preview_through_the_cli(dataset: Path, tmp_path: Path) -> None:
-    r = run(sys.executable, "-m", "datagen", "export", str(dataset), "--format", "nerf",
-            str(tmp_path / "nerf"), "-o", "depth=false")
+    r = run(
+        sys.executable,
+        "-m",
+        "datagen",
+        "export",
+        str(dataset),
+        "--format",
+        "nerf",
+        str(tmp_path / "nerf"),
+        "-o",
+        "depth=false",
+    )
     assert r.returncode == 0, r.stderr
     assert list((tmp_path / "nerf").rglob("transforms_train.json"))
-    r = run(sys.executable, "-m", "datagen", "export", str(dataset), "--format", "nerf", str(tmp_path / "x"),
-            "-o", "colour=1")
+    r = run(
+        sys.executable,
+        "-m",
+        "datagen",
+        "export",
+        str(dataset),
+        "--format",
+        "nerf",
+        str(tmp_path / "x"),
+        "-o",
+        "colour=1",
+    )
     assert r.returncode == 2 and "--option" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()
     r = run(sys.executable, "-m", "datagen", "preview", str(dataset), "--out", str(tmp_path / "pv"))
@@ -125,7 +176,11 @@ def test_export_and_preview_through_the_cli(dataset: Path, tmp_path: Path) -> No
         (["render", "{out}", "--views", "0"], 2, "--views: must be at least 1"),
         (["render", "{out}", "--resolution", "big"], 2, "--resolution: expected an integer"),
         (["render", "{out}", "--shard", "3/2"], 2, "--shard: expected 1 <= i <= N"),
-        (["render", "{out}", "--distance", "2", "1"], 2, "--distance: MIN 2.0 is larger than MAX 1.0"),
+        (
+            ["render", "{out}", "--distance", "2", "1"],
+            2,
+            "--distance: MIN 2.0 is larger than MAX 1.0",
+        ),
         (["render", "{out}", "--near-surface", "1.5"], 2, "--near-surface: must be in [0.0, 1.0]"),
         (["render", "{out}", "--sampler", "cube"], 2, "--sampler: invalid choice"),
         (["render", "{out}", "--instances", "0"], 2, "nothing to render"),
@@ -134,11 +189,17 @@ def test_export_and_preview_through_the_cli(dataset: Path, tmp_path: Path) -> No
         (["explode"], 2, "invalid choice: 'explode'"),
         (["export", "{out}", "x"], 2, "--format"),
         (["export", "{out}", "--format", "nerf", "{out}-x"], 1, "dataset directory does not exist"),
-        (["export", "{out}", "--format", "nerf", "{out}-x", "-o", "depth"], 2, "expected KEY=VALUE"),
+        (
+            ["export", "{out}", "--format", "nerf", "{out}-x", "-o", "depth"],
+            2,
+            "expected KEY=VALUE",
+        ),
         (["preview", "{out}"], 1, "dataset directory does not exist"),
     ],
 )
-def test_bad_input_is_one_clear_line(tmp_path: Path, capsys, args: list[str], code: int, needle: str) -> None:
+def test_bad_input_is_one_clear_line(
+    tmp_path: Path, capsys, args: list[str], code: int, needle: str
+) -> None:
     out = tmp_path / "ds"
     argv = [a.replace("{out}", str(out)) for a in args]
     assert cli.main(argv) == code
@@ -157,20 +218,45 @@ def test_malformed_dataset_is_named(tmp_path: Path, capsys) -> None:
     assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == ["manifest.json"]
 
 
-def test_errors_end_with_an_ns_error_line_when_the_protocol_is_on(tmp_path: Path, capsys, monkeypatch) -> None:
+def test_errors_end_with_an_ns_error_line_when_the_protocol_is_on(
+    tmp_path: Path, capsys, monkeypatch
+) -> None:
     """The Blender add-on sets NS_PROGRESS_PROTOCOL (or passes --progress-lines) and shows the
     message of the NS_ERROR line when the job fails."""
     folder = tmp_path / "mine"
     folder.mkdir()
     (folder / "notes.txt").write_text("not a dataset")
     cases = [
-        (["render", str(folder), "--classes", "chair"], 1, f"{folder}: not empty and not a datagen dataset"),
-        (["render", str(tmp_path / "new"), "--views", "0"], 2, "argument --views: must be at least 1, got 0"),
-        (["render", str(tmp_path / "new"), "--classes", "teapot"], 2, "argument --classes: unknown class 'teapot'"),
+        (
+            ["render", str(folder), "--classes", "chair"],
+            1,
+            f"{folder}: not empty and not a datagen dataset",
+        ),
+        (
+            ["render", str(tmp_path / "new"), "--views", "0"],
+            2,
+            "argument --views: must be at least 1, got 0",
+        ),
+        (
+            ["render", str(tmp_path / "new"), "--classes", "teapot"],
+            2,
+            "argument --classes: unknown class 'teapot'",
+        ),
         (["explode"], 2, "invalid choice: 'explode'"),
         (["preview", str(tmp_path / "none")], 1, "dataset directory does not exist"),
-        (["export", str(tmp_path / "none"), "--format", "nerf", str(tmp_path / "x"), "-o", "depth"], 2,
-         "argument --option: expected KEY=VALUE"),
+        (
+            [
+                "export",
+                str(tmp_path / "none"),
+                "--format",
+                "nerf",
+                str(tmp_path / "x"),
+                "-o",
+                "depth",
+            ],
+            2,
+            "argument --option: expected KEY=VALUE",
+        ),
     ]
     monkeypatch.setenv("NS_PROGRESS_PROTOCOL", "1")
     for argv, code, needle in cases:
@@ -178,7 +264,9 @@ def test_errors_end_with_an_ns_error_line_when_the_protocol_is_on(tmp_path: Path
         err = capsys.readouterr().err.splitlines()
         assert err[-1].startswith("NS_ERROR ") and needle in err[-1], (argv, err)
         human = [line for line in err if "error: " in line]
-        assert len(human) == 1 and human[0].split("error: ", 1)[1] == err[-1][len("NS_ERROR "):], err
+        assert len(human) == 1 and human[0].split("error: ", 1)[1] == err[-1][len("NS_ERROR ") :], (
+            err
+        )
     monkeypatch.delenv("NS_PROGRESS_PROTOCOL")
     for argv, code, _ in cases:  # off: the one human line only
         assert cli.main(argv) == code
@@ -188,7 +276,10 @@ def test_errors_end_with_an_ns_error_line_when_the_protocol_is_on(tmp_path: Path
     assert capsys.readouterr().err.splitlines()[-1].startswith(f"NS_ERROR {folder}: not empty")
     assert cli.main(["render", str(folder), "--views", "0", "--progress-lines"]) == 2
     assert capsys.readouterr().err.splitlines()[-1].startswith("NS_ERROR argument --views")
-    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"] and not (tmp_path / "new").exists()
+    assert (
+        sorted(p.name for p in folder.iterdir()) == ["notes.txt"]
+        and not (tmp_path / "new").exists()
+    )
 
 
 def test_progress_lines_option_asks_for_protocol_progress(tmp_path: Path, monkeypatch) -> None:
@@ -210,7 +301,10 @@ def test_progress_lines_option_asks_for_protocol_progress(tmp_path: Path, monkey
 def test_bad_arguments_in_a_real_process(tmp_path: Path) -> None:
     r = run(sys.executable, "-m", "datagen", "render", str(tmp_path / "ds"), "--views", "-3")
     assert r.returncode == 2
-    assert r.stderr.splitlines()[0] == "python -m datagen render: error: argument --views: must be at least 1, got -3"
+    assert (
+        r.stderr.splitlines()[0]
+        == "python -m datagen render: error: argument --views: must be at least 1, got -3"
+    )
     assert "Traceback" not in r.stderr and not (tmp_path / "ds").exists()
 
 
@@ -220,10 +314,30 @@ def test_help(capsys, command: list[str]) -> None:
     text = capsys.readouterr().out
     assert "usage:" in text
     if command == ["render"]:
-        for flag in ("--classes", "--instances", "--rooms", "--views", "--resolution", "--samples",
-                     "--denoise", "--sampler", "--distance", "--elevation", "--jitter", "--background",
-                     "--texture", "--points", "--surface-points", "--near-surface", "--seed", "--workers",
-                     "--shard", "--restart-every", "--no-progress", "--progress-lines"):
+        for flag in (
+            "--classes",
+            "--instances",
+            "--rooms",
+            "--views",
+            "--resolution",
+            "--samples",
+            "--denoise",
+            "--sampler",
+            "--distance",
+            "--elevation",
+            "--jitter",
+            "--background",
+            "--texture",
+            "--points",
+            "--surface-points",
+            "--near-surface",
+            "--seed",
+            "--workers",
+            "--shard",
+            "--restart-every",
+            "--no-progress",
+            "--progress-lines",
+        ):
             assert flag in text, flag
 
 
@@ -234,14 +348,35 @@ def test_help(capsys, command: list[str]) -> None:
 def _blender_argv(*ours: str) -> list[str]:
     # With the bpy module, "python entry.py <blender args> -- <ours>" gives the script the same
     # sys.argv tail that "blender --background ... --python entry.py -- <ours>" does.
-    return [sys.executable, str(ENTRY), "--background", "--python-exit-code", "1", "--python", str(ENTRY),
-            "--", *ours]
+    return [
+        sys.executable,
+        str(ENTRY),
+        "--background",
+        "--python-exit-code",
+        "1",
+        "--python",
+        str(ENTRY),
+        "--",
+        *ours,
+    ]
 
 
 def test_entry_script_renders_in_process(tmp_path: Path) -> None:
     out = tmp_path / "ds"
-    r = run(*_blender_argv("render", str(out), "--classes", "mug", "--instances", "1", "--seed", "11",
-                           *TINY, "--no-progress"))
+    r = run(
+        *_blender_argv(
+            "render",
+            str(out),
+            "--classes",
+            "mug",
+            "--instances",
+            "1",
+            "--seed",
+            "11",
+            *TINY,
+            "--no-progress",
+        )
+    )
     assert r.returncode == 0, r.stderr
     ds = Dataset(out)
     assert ds.instance_ids() == ["mug/000000"]
@@ -252,8 +387,20 @@ def test_entry_script_renders_in_process(tmp_path: Path) -> None:
 def test_entry_script_same_instance_as_python_m(dataset: Path, tmp_path: Path) -> None:
     # In-process (entry) and worker-subprocess (python -m) rendering give identical files.
     out = tmp_path / "ds"
-    r = run(*_blender_argv("render", str(out), "--classes", "chair", "--instances", "1", "--seed", "11",
-                           *TINY, "--no-progress"))
+    r = run(
+        *_blender_argv(
+            "render",
+            str(out),
+            "--classes",
+            "chair",
+            "--instances",
+            "1",
+            "--seed",
+            "11",
+            *TINY,
+            "--no-progress",
+        )
+    )
     assert r.returncode == 0, r.stderr
     ref = read_json(dataset / "manifest.json")["instances"]["chair/000000"]["sha256"]
     assert read_json(out / "manifest.json")["instances"]["chair/000000"]["sha256"] == ref
@@ -268,7 +415,9 @@ def test_entry_script_same_instance_as_python_m(dataset: Path, tmp_path: Path) -
         (["preview", "{out}"], 1, "dataset directory does not exist"),
     ],
 )
-def test_entry_script_errors_cleanly(tmp_path: Path, ours: list[str], code: int, needle: str) -> None:
+def test_entry_script_errors_cleanly(
+    tmp_path: Path, ours: list[str], code: int, needle: str
+) -> None:
     out = tmp_path / "ds"
     r = run(*_blender_argv(*[a.replace("{out}", str(out)) for a in ours]))
     assert r.returncode == code, r.stderr
@@ -280,5 +429,9 @@ def test_entry_script_worker_mode_speaks_the_protocol() -> None:
     # "-- --worker" is how a Blender coordinator starts further Blenders as workers.
     r = run(*_blender_argv("--worker"), input="")
     assert r.returncode == 0, r.stderr
-    hello = [json.loads(line.split(" ", 1)[1]) for line in r.stdout.splitlines() if line.startswith("@@datagen ")]
+    hello = [
+        json.loads(line.split(" ", 1)[1])
+        for line in r.stdout.splitlines()
+        if line.startswith("@@datagen ")
+    ]
     assert hello and hello[0]["type"] == "hello" and hello[0]["blender_version"] == bpy_version()

@@ -163,7 +163,9 @@ def test_canonical_frame_and_world_round_trip() -> None:
     world = rng.uniform([-2, 1, 0], [3, 1.5, 0.2], (500, 3))
     loc, scale = cv.canonical_frame(world)
     canon = cv.world_to_canonical(world, loc, scale)
-    assert np.abs(canon).max() == pytest.approx(0.5) and (canon.max(0) - canon.min(0)).max() == pytest.approx(1.0)
+    assert np.abs(canon).max() == pytest.approx(0.5) and (
+        canon.max(0) - canon.min(0)
+    ).max() == pytest.approx(1.0)
     np.testing.assert_allclose(canon.max(0), -canon.min(0), atol=1e-12)  # centred
     np.testing.assert_allclose(cv.canonical_to_world(canon, loc, scale), world, atol=1e-12)
     M, Minv = cv.canonical_to_world_matrix(loc, scale), cv.world_to_canonical_matrix(loc, scale)
@@ -220,7 +222,11 @@ def test_pose_without_scale_removes_a_camera_objects_scale() -> None:
     shear[0, 1] = 0.3
     mirror = np.diag([1.0, -1.0, 1.0, 1.0])
     flat = np.diag([1.0, 0.0, 1.0, 1.0])
-    for bad, message in ((mw @ shear, "not perpendicular"), (mw @ mirror, "mirrors"), (flat, "length 0")):
+    for bad, message in (
+        (mw @ shear, "not perpendicular"),
+        (mw @ mirror, "mirrors"),
+        (flat, "length 0"),
+    ):
         with pytest.raises(cv.ConventionError, match=message):
             cv.pose_without_scale(bad)
     projective = np.array(mw)
@@ -235,11 +241,21 @@ def _unrounded_K(cam: cv.BlenderCamera) -> tuple[np.ndarray, float, float]:
     w = cam.resolution_x * cam.resolution_percentage / 100
     h = cam.resolution_y * cam.resolution_percentage / 100
     par = cam.pixel_aspect_y / cam.pixel_aspect_x
-    fit = cam.sensor_fit if cam.sensor_fit != "AUTO" else ("HORIZONTAL" if cam.pixel_aspect_x * w >= cam.pixel_aspect_y * h else "VERTICAL")
+    fit = (
+        cam.sensor_fit
+        if cam.sensor_fit != "AUTO"
+        else ("HORIZONTAL" if cam.pixel_aspect_x * w >= cam.pixel_aspect_y * h else "VERTICAL")
+    )
     S = cam.sensor_height if cam.sensor_fit == "VERTICAL" else cam.sensor_width
     view = w if fit == "HORIZONTAL" else par * h
     fx = cam.lens / S * view
-    K = np.array([[fx, 0, w / 2 - cam.shift_x * view], [0, fx / par, h / 2 + cam.shift_y * view / par], [0, 0, 1.0]])
+    K = np.array(
+        [
+            [fx, 0, w / 2 - cam.shift_x * view],
+            [0, fx / par, h / 2 + cam.shift_y * view / par],
+            [0, 0, 1.0],
+        ]
+    )
     return K, w, h
 
 
@@ -265,6 +281,8 @@ def test_K_at_rendered_size_leaves_whole_sizes_and_refuses_tiny_ones() -> None:
     K = np.array([[633.6 * 50 / 36, 0, 316.8], [0, 633.6 * 50 / 36, 178.2], [0, 0, 1]])
     got, W, H = cv.K_at_rendered_size(K, 633.6, 356.4)
     assert (W, H) == (633, 356)
-    np.testing.assert_allclose(got, cv.blender_to_K(cv.BlenderCamera(resolution_percentage=33))[0], rtol=1e-12)
+    np.testing.assert_allclose(
+        got, cv.blender_to_K(cv.BlenderCamera(resolution_percentage=33))[0], rtol=1e-12
+    )
     with pytest.raises(cv.ConventionError, match="at least 1 x 1"):
         cv.K_at_rendered_size(K, 0.5, 10.0)

@@ -17,7 +17,11 @@ from datagen import dataset as ds
 
 def make_dataset(root: Path, n: int = 3) -> ds.Dataset:
     manifest = ds.new_manifest(
-        seed=7, settings={"views": 2}, classes=["mug"], generator_version="test", blender_version=None
+        seed=7,
+        settings={"views": 2},
+        classes=["mug"],
+        generator_version="test",
+        blender_version=None,
     )
     rng = np.random.default_rng(0)
     for i in range(n):
@@ -25,7 +29,12 @@ def make_dataset(root: Path, n: int = 3) -> ds.Dataset:
         with ds.atomic_instance_dir(root / iid, ds.is_instance_dir) as tmp:
             ds.atomic_write_json(tmp / ds.PARAMS, {"class": "mug", "seed": i})
             views = [
-                ds.View(K=cv.K_from_fov(50, 32, 24), c2w=cv.look_at([2, 0, 1], [0, 0, 0]), width=32, height=24)
+                ds.View(
+                    K=cv.K_from_fov(50, 32, 24),
+                    c2w=cv.look_at([2, 0, 1], [0, 0, 0]),
+                    width=32,
+                    height=24,
+                )
             ]
             ds.write_cameras(tmp / ds.CAMERAS, views)
             pts = rng.uniform(-0.55, 0.55, (1000, 3)).astype(np.float32)
@@ -136,7 +145,9 @@ def test_unknown_format_version(tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "manifest.json").read_text())
     doc["format_version"] = 99
     (tmp_path / "manifest.json").write_text(json.dumps(doc))
-    with pytest.raises(ds.DatasetError, match=r"manifest\.json: format_version 99 is not supported"):
+    with pytest.raises(
+        ds.DatasetError, match=r"manifest\.json: format_version 99 is not supported"
+    ):
         ds.Dataset(tmp_path)
 
 
@@ -157,7 +168,9 @@ def test_non_rigid_c2w(tmp_path: Path) -> None:
     path.write_text(json.dumps(doc))
     with pytest.raises(ds.DatasetError) as e:
         d.instance("mug/000000").views()
-    assert str(path) in str(e.value) and "views[0]" in str(e.value) and "not a rigid" in str(e.value)
+    assert (
+        str(path) in str(e.value) and "views[0]" in str(e.value) and "not a rigid" in str(e.value)
+    )
 
 
 @pytest.mark.parametrize("name", [ds.POINTS, ds.POINTCLOUD, ds.CAMERAS])
@@ -165,7 +178,11 @@ def test_missing_file(tmp_path: Path, name: str) -> None:
     d = make_dataset(tmp_path, 1)
     inst = d.instance("mug/000000")
     os.unlink(inst.path(name))
-    loader = {ds.POINTS: inst.load_points, ds.POINTCLOUD: inst.load_pointcloud, ds.CAMERAS: inst.views}[name]
+    loader = {
+        ds.POINTS: inst.load_points,
+        ds.POINTCLOUD: inst.load_pointcloud,
+        ds.CAMERAS: inst.views,
+    }[name]
     with pytest.raises(ds.DatasetError, match=f"{name}: file is missing"):
         loader()
 
@@ -218,8 +235,22 @@ def test_safe_instance_ids_pass(iid: str) -> None:
     assert ds.check_instance_id(iid, "manifest.json") == iid
 
 
-@pytest.mark.parametrize("iid", ["../x", "chair/..", "chair/.tmp-x", "/etc", "chair", "a/b/c", "a\\b/c",
-                                 "chair/", "chair/a b", 7, None])
+@pytest.mark.parametrize(
+    "iid",
+    [
+        "../x",
+        "chair/..",
+        "chair/.tmp-x",
+        "/etc",
+        "chair",
+        "a/b/c",
+        "a\\b/c",
+        "chair/",
+        "chair/a b",
+        7,
+        None,
+    ],
+)
 def test_unsafe_instance_ids_are_refused(iid: object) -> None:
     with pytest.raises(ds.DatasetError, match=r"manifest\.json: instance id"):
         ds.check_instance_id(iid, "manifest.json")
@@ -233,8 +264,11 @@ def test_resolve_inside_follows_symlinks(tmp_path: Path) -> None:
     (root / "link.png").symlink_to(tmp_path / "outside.png")
     (root / "sub" / "inner.png").symlink_to(root / "in.png")  # a link that stays inside is fine
     assert ds.resolve_inside(root, "sub/inner.png", root / "f.json") == root / "sub" / "inner.png"
-    for bad, message in (("link.png", "outside"), ("../outside.png", "must be a relative path"),
-                         (str(tmp_path / "outside.png"), "must be a relative path")):
+    for bad, message in (
+        ("link.png", "outside"),
+        ("../outside.png", "must be a relative path"),
+        (str(tmp_path / "outside.png"), "must be a relative path"),
+    ):
         with pytest.raises(ds.DatasetError, match=message) as e:
             ds.resolve_inside(root, bad, root / "f.json")
         assert str(e.value).startswith(f"{root / 'f.json'}: ")
@@ -282,7 +316,9 @@ def test_writes_honour_the_umask(tmp_path: Path, umask: int) -> None:
 
 
 def test_manifest_status_must_be_known(tmp_path: Path) -> None:
-    doc = ds.new_manifest(seed=0, settings={}, classes=["c"], generator_version="t", blender_version=None)
+    doc = ds.new_manifest(
+        seed=0, settings={}, classes=["c"], generator_version="t", blender_version=None
+    )
     doc["instances"]["c/000000"] = {"seed": 0, "status": "pending"}
     with pytest.raises(ds.DatasetError, match=r"instances\['c/000000'\].status is 'pending'"):
         ds.validate_manifest(doc, tmp_path / "manifest.json")
@@ -292,7 +328,9 @@ def test_manifest_status_must_be_known(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("edit", ["missing", "foreign", "not-a-dict"])
-def test_cameras_json_with_foreign_or_missing_conventions_is_refused(tmp_path: Path, edit: str) -> None:
+def test_cameras_json_with_foreign_or_missing_conventions_is_refused(
+    tmp_path: Path, edit: str
+) -> None:
     """docs/CONVENTIONS.md: readers refuse a file whose conventions block differs or is absent."""
     d = make_dataset(tmp_path, 1)
     path = tmp_path / "mug/000000/cameras.json"
@@ -333,7 +371,9 @@ def test_frame_prefers_pointcloud_and_falls_back_to_points(tmp_path: Path) -> No
     os.unlink(inst.path(ds.POINTS))  # pointcloud.npz alone (a "render selection" instance)
     assert inst.frame()[1] == scale
     os.unlink(inst.path(ds.POINTCLOUD))
-    with pytest.raises(ds.DatasetError, match=r"000000: neither pointcloud\.npz nor points\.npz is there"):
+    with pytest.raises(
+        ds.DatasetError, match=r"000000: neither pointcloud\.npz nor points\.npz is there"
+    ):
         inst.frame()
 
 
@@ -342,10 +382,17 @@ def test_frame_files_that_disagree_are_refused(tmp_path: Path) -> None:
     inst = d.instance("mug/000000")
     p = inst.load_points()
     ds.write_points(inst.path(ds.POINTS), ds.Points(p.points, p.occupancies, np.zeros(3), 1.5))
-    with pytest.raises(ds.DatasetError, match=r"points\.npz: loc \[0\.0, 0\.0, 0\.0\] / scale 1\.5 disagree with pointcloud\.npz's"):
+    with pytest.raises(
+        ds.DatasetError,
+        match=r"points\.npz: loc \[0\.0, 0\.0, 0\.0\] / scale 1\.5 disagree with pointcloud\.npz's",
+    ):
         inst.frame()
     # A bad loc/scale in the preferred file is named too.
     pc = inst.load_pointcloud()
-    ds.write_pointcloud(inst.path(ds.POINTCLOUD), ds.PointCloud(pc.points, pc.normals, np.zeros(3), -1.0))
-    with pytest.raises(ds.DatasetError, match=r"pointcloud\.npz: scale must be one finite positive number"):
+    ds.write_pointcloud(
+        inst.path(ds.POINTCLOUD), ds.PointCloud(pc.points, pc.normals, np.zeros(3), -1.0)
+    )
+    with pytest.raises(
+        ds.DatasetError, match=r"pointcloud\.npz: scale must be one finite positive number"
+    ):
         inst.frame()

@@ -48,7 +48,9 @@ def render_sphere(
     return rgba, depth, normal
 
 
-def make_dataset(root: Path, W: int = 32, H: int = 24, shift: tuple[float, float] = (1.3, -0.7)) -> ds.Dataset:
+def make_dataset(
+    root: Path, W: int = 32, H: int = 24, shift: tuple[float, float] = (1.3, -0.7)
+) -> ds.Dataset:
     """Three 'ball' instances (one per split) and one 'pebble' (train), N_VIEWS views each;
     ``shift``: the principal point's offset from the image centre in pixels (a lens shift)."""
     import trimesh
@@ -189,8 +191,15 @@ def load_nerfstudio(scene: Path) -> list[dict]:
     for frame in meta["frames"]:
         fx, fy, cx, cy = (frame.get(k, meta.get(k)) for k in ("fl_x", "fl_y", "cx", "cy"))
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        out.append({"img": read_png(scene / frame["file_path"]), "K": K, "frame": frame,
-                    "c2w": np.array(frame["transform_matrix"]) @ FLIP, "meta": meta})
+        out.append(
+            {
+                "img": read_png(scene / frame["file_path"]),
+                "K": K,
+                "frame": frame,
+                "c2w": np.array(frame["transform_matrix"]) @ FLIP,
+                "meta": meta,
+            }
+        )
     return out
 
 
@@ -199,8 +208,9 @@ def opengl_project(pts: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray) -> np.nda
     frame (x right, y up, looking down -z) as the NeRF ray code does."""
     gl = c2w_cv @ FLIP
     pc = (pts - gl[:3, 3]) @ gl[:3, :3]
-    return np.stack([K[0, 0] * pc[:, 0] / -pc[:, 2] + K[0, 2],
-                     -K[1, 1] * pc[:, 1] / -pc[:, 2] + K[1, 2]], -1)
+    return np.stack(
+        [K[0, 0] * pc[:, 0] / -pc[:, 2] + K[0, 2], -K[1, 1] * pc[:, 1] / -pc[:, 2] + K[1, 2]], -1
+    )
 
 
 def test_nerf_round_trip(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
@@ -251,11 +261,14 @@ def test_nerf_round_trip(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
         assert studio["depth_unit_scale_factor"] == 1e-3
 
 
-def test_nerf_synthetic_refuses_what_the_original_loaders_lose(dataset: ds.Dataset,
-                                                                tmp_path: Path) -> None:
+def test_nerf_synthetic_refuses_what_the_original_loaders_lose(
+    dataset: ds.Dataset, tmp_path: Path
+) -> None:
     """A lens shift would be dropped silently by cx = W/2: refused, naming the instance and view;
     the nerfstudio flavour keeps it exactly (and writes no transforms_{split}.json)."""
-    with pytest.raises(ExportError, match=r"ball/000000 views\[0\]: principal point .* flavour='nerfstudio'"):
+    with pytest.raises(
+        ExportError, match=r"ball/000000 views\[0\]: principal point .* flavour='nerfstudio'"
+    ):
         export(dataset.root, "nerf", tmp_path / "nerf")
     assert list(tmp_path.iterdir()) == []
     out = export(dataset.root, "nerf", tmp_path / "studio", flavour="nerfstudio")
@@ -272,7 +285,9 @@ def test_nerf_synthetic_refuses_what_the_original_loaders_lose(dataset: ds.Datas
             assert_same_projection(PROBES, v, opengl_project(PROBES, f["K"], f["c2w"]))
 
 
-def test_nerf_synthetic_refuses_per_view_intrinsics(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
+def test_nerf_synthetic_refuses_per_view_intrinsics(
+    centred_dataset: ds.Dataset, tmp_path: Path
+) -> None:
     import shutil
 
     root = tmp_path / "data"
@@ -299,7 +314,9 @@ def test_nerf_depth_range(centred_dataset: ds.Dataset, tmp_path: Path) -> None:
         assert depth[depth > 0].min() >= 0.5 and depth.max() <= 10.0
         meta = json.loads((out / iid / "transforms_train.json").read_text())["neural_scenes"]
         assert meta["scene_scale"] == s and meta["depth_range"] == [0.5, 10.0]
-    with pytest.raises(ExportError, match=r"span a ratio .* more than the depth range 2-2\.2 allows"):
+    with pytest.raises(
+        ExportError, match=r"span a ratio .* more than the depth range 2-2\.2 allows"
+    ):
         export(centred_dataset.root, "nerf", tmp_path / "b", depth_range=(2.0, 2.2))
     out = export(centred_dataset.root, "nerf", tmp_path / "c", depth_range=None)
     assert set(json.loads((out / SIDECAR).read_text())["scene_scales"].values()) == {1.0}
@@ -401,7 +418,9 @@ def test_srn_export_resolution(square_dataset: ds.Dataset, tmp_path: Path) -> No
     """Exported at the side SRN trains at, its loader needs no cx rescale: the loader's camera
     at the exported size projects like ours scaled by side / W (pixel-centre convention)."""
     side = 12
-    out = export(square_dataset.root, "srn", tmp_path / "srn", split="train", resolution=side, depth=True)
+    out = export(
+        square_dataset.root, "srn", tmp_path / "srn", split="train", resolution=side, depth=True
+    )
     inst = square_dataset.instance("ball/000000")
     got = load_srn_instance(out / "ball_train" / inst.name)
     assert (got["H"], got["W"]) == (side, side)
@@ -414,7 +433,10 @@ def test_srn_export_resolution(square_dataset: ds.Dataset, tmp_path: Path) -> No
         # area-averaged: the mean colour is kept (to rounding)
         full = np.round(ds.composite(inst.load_rgba(i), (1.0, 1.0, 1.0)) * 255)
         assert abs(got["rgb"][i].mean() - full.mean()) < 1.0
-        assert read_png(out / "ball_train" / inst.name / "depth" / f"{i:06d}.png").shape == (side, side)
+        assert read_png(out / "ball_train" / inst.name / "depth" / f"{i:06d}.png").shape == (
+            side,
+            side,
+        )
     with pytest.raises(ValueError, match="resolution"):
         export(square_dataset.root, "srn", tmp_path / "bad", resolution=3)
 
@@ -692,9 +714,12 @@ def _tree(root: Path) -> dict[str, bytes | str]:
     """Every entry under ``root``: file bytes, link targets, or "dir" (for before/after checks)."""
     import os
 
-    return {str(p.relative_to(root)): ("link:" + os.readlink(p) if p.is_symlink()
-                                       else p.read_bytes() if p.is_file() else "dir")
-            for p in sorted(root.rglob("*"))}
+    return {
+        str(p.relative_to(root)): (
+            "link:" + os.readlink(p) if p.is_symlink() else p.read_bytes() if p.is_file() else "dir"
+        )
+        for p in sorted(root.rglob("*"))
+    }
 
 
 @pytest.fixture()
@@ -709,7 +734,9 @@ def data_copy(dataset: ds.Dataset, tmp_path: Path) -> Path:
 def _cli_export(root: Path, out: Path, *extra: str) -> int:
     from datagen.cli import main
 
-    return main(["export", str(root), "--format", "nerf", str(out), "-o", "flavour=nerfstudio", *extra])
+    return main(
+        ["export", str(root), "--format", "nerf", str(out), "-o", "flavour=nerfstudio", *extra]
+    )
 
 
 @pytest.mark.parametrize("bad", ["../outside", "ball/../../outside", "/etc"])
@@ -751,8 +778,9 @@ def test_export_null_near_names_cameras_json(data_copy: Path, tmp_path: Path, ca
     assert not (tmp_path / "out").exists()
 
 
-def test_export_overwrite_never_replaces_a_user_folder(dataset: ds.Dataset, tmp_path: Path,
-                                                       capsys) -> None:
+def test_export_overwrite_never_replaces_a_user_folder(
+    dataset: ds.Dataset, tmp_path: Path, capsys
+) -> None:
     user = tmp_path / "mine"
     user.mkdir()
     (user / "notes.txt").write_text("mine")

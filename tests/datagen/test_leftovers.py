@@ -34,16 +34,32 @@ from datagen.scratch import RENDER_SCRATCH_PREFIX, WORKER_TMP_PREFIX, scratch_ba
 from datagen.settings import JobSpec, RenderSettings
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = ["--views", "2", "--resolution", "32", "--samples", "4", "--points", "2000",
-        "--surface-points", "2000"]
+TINY = [
+    "--views",
+    "2",
+    "--resolution",
+    "32",
+    "--samples",
+    "4",
+    "--points",
+    "2000",
+    "--surface-points",
+    "2000",
+]
 TINY_SETTINGS = RenderSettings(views=2, resolution=32, samples=4, n_points=2000, n_surface=2000)
 
-needs_proc = pytest.mark.skipif(not list(Path("/proc/self/task").glob("*/children")),
-                                reason="needs Linux /proc/<pid>/task/<tid>/children")
+needs_proc = pytest.mark.skipif(
+    not list(Path("/proc/self/task").glob("*/children")),
+    reason="needs Linux /proc/<pid>/task/<tid>/children",
+)
 
 
 def _env(**extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("DATAGEN_RENDER_FN", "NS_PROGRESS_PROTOCOL")
+    }
     env["PYTHONPATH"] = str(ROOT)
     env.update(extra)
     return env
@@ -107,10 +123,18 @@ def test_render_scratch_is_named_after_its_process_and_swept_when_that_is_gone()
 def test_render_scratch_goes_at_process_exit(tmp_path: Path) -> None:
     """A process that exits without closing its renderer (a worker at the end of its stdin, or
     after SIGTERM) leaves no scratch folder."""
-    code = ("import sys\nfrom datagen.blender import render as R\n"
-            "r = R.get_renderer()\nprint(r._tmp)\nsys.exit(0)\n")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(TMPDIR=str(tmp_path)),
-                       capture_output=True, text=True, timeout=120)
+    code = (
+        "import sys\nfrom datagen.blender import render as R\n"
+        "r = R.get_renderer()\nprint(r._tmp)\nsys.exit(0)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env=_env(TMPDIR=str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     scratch = Path(r.stdout.strip().splitlines()[-1])
     assert scratch.name.startswith(RENDER_SCRATCH_PREFIX)
@@ -124,8 +148,9 @@ def test_in_process_render_follows_umask_022(tmp_path: Path) -> None:
     job = JobSpec(classes=["mug"], instances=1, seed=0, settings=TINY_SETTINGS)
     old = os.umask(0o022)
     try:
-        summary = coordinator.render_dataset(tmp_path / "ds", job,
-                                             coordinator.RunOptions(in_process=True, progress="none"))
+        summary = coordinator.render_dataset(
+            tmp_path / "ds", job, coordinator.RunOptions(in_process=True, progress="none")
+        )
     finally:
         os.umask(old)
     try:
@@ -147,10 +172,28 @@ def test_killed_worker_leaves_no_temporaries_and_files_follow_umask_027(tmp_path
     tmp = tmp_path / "tmp"  # the run's TMPDIR
     tmp.mkdir()
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-m", "datagen", "render", str(out), "--classes", "mug", "--instances", "2",
-           *TINY, "--no-progress"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(TMPDIR=str(tmp)), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, umask=0o027)
+    cmd = [
+        sys.executable,
+        "-m",
+        "datagen",
+        "render",
+        str(out),
+        "--classes",
+        "mug",
+        "--instances",
+        "2",
+        *TINY,
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        env=_env(TMPDIR=str(tmp)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        umask=0o027,
+    )
     seen: set[int] = set()
     killed: list[Path] = []  # what the killed worker had: its scratch folder and TMPDIR
     deadline = time.monotonic() + 120
@@ -163,7 +206,10 @@ def test_killed_worker_leaves_no_temporaries_and_files_follow_umask_027(tmp_path
             killed = [*_scratch_dirs(pid, tmp), *tmp.glob(f"{WORKER_TMP_PREFIX}{proc.pid}-*")]
             blender = list(tmp.glob(f"{WORKER_TMP_PREFIX}{proc.pid}-*/blender_*"))
             os.kill(pid, signal.SIGKILL)
-            assert len(killed) == 2 and len(blender) == 1, (killed, blender)  # Blender used its TMPDIR
+            assert len(killed) == 2 and len(blender) == 1, (
+                killed,
+                blender,
+            )  # Blender used its TMPDIR
         time.sleep(0.02)
     _, err = proc.communicate(timeout=60)
     assert killed, "the worker was never seen rendering the second instance: " + err

@@ -148,6 +148,7 @@ def test_normal_map_axes() -> None:
 
 def test_colormap_close_to_viridis() -> None:
     import matplotlib  # a test-only dependency in both venvs (datagen itself never imports it)
+
     t = np.linspace(0, 1, 257)
     ref = matplotlib.colormaps["viridis"](t)[:, :3]
     assert np.abs(pv.colormap(t) - ref).max() < 0.025
@@ -246,9 +247,11 @@ def test_empty_mesh_fails_and_writes_nothing(dataset: ds.Dataset, tmp_path: Path
     root = tmp_path / "data"
     shutil.copytree(dataset.root, root)
     mesh = root / IDS[-1] / ds.MESH
-    mesh.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
-                     b"property float z\nelement face 0\nproperty list uchar int vertex_indices\n"
-                     b"end_header\n")
+    mesh.write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+        b"property float z\nelement face 0\nproperty list uchar int vertex_indices\n"
+        b"end_header\n"
+    )
     out = tmp_path / "preview"
     assert main(["preview", str(root), "--out", str(out)]) == 1
     err = capsys.readouterr().err

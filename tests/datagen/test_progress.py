@@ -45,7 +45,9 @@ COUNTS = [
 
 @pytest.mark.parametrize(("done", "total"), COUNTS)
 @pytest.mark.parametrize(("message", "normalised"), MESSAGES)
-def test_progress_line_round_trips(done: float, total: float | None, message: str, normalised: str) -> None:
+def test_progress_line_round_trips(
+    done: float, total: float | None, message: str, normalised: str
+) -> None:
     line = P.progress_line(done, total, message)
     assert "\n" not in line and "\r" not in line and len(line.splitlines()) == 1
     p = P.parse_progress(line)
@@ -87,11 +89,14 @@ def test_error_lines() -> None:
     assert P.parse_error_tag("NS_ERRORS 1") is None
     assert P.parse_error_tag("error: x: y") is None
     assert P.parse_error("error: x: y") == "x: y"  # our CLIs' one-line errors, without the tag
-    assert P.parse_error("python -m datagen render: error: argument --views: must be at least 1") == (
-        "argument --views: must be at least 1")
+    assert P.parse_error(
+        "python -m datagen render: error: argument --views: must be at least 1"
+    ) == ("argument --views: must be at least 1")
     assert P.parse_progress("NS_PROGRESS_PROTOCOL=1") is None
     # The first tag says what a line is: either may quote the other.
-    assert P.parse_progress("NS_PROGRESS 1 2 NS_ERROR quoted") == P.Progress(1, 2, "NS_ERROR quoted")
+    assert P.parse_progress("NS_PROGRESS 1 2 NS_ERROR quoted") == P.Progress(
+        1, 2, "NS_ERROR quoted"
+    )
     assert P.parse_error("NS_PROGRESS 1 2 NS_ERROR quoted") is None
     assert P.parse_error("NS_PROGRESS 1 2 error: x") is None
     assert P.parse_error("NS_ERRORS then NS_ERROR real") == "real"
@@ -105,11 +110,19 @@ def test_protocol_requested() -> None:
 
 def test_the_module_is_stdlib_only() -> None:
     # Blender's own Python runs it inside the add-on: nothing but the standard library may load.
-    code = (f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); before = set(sys.modules); "
-            "import datagen.progress; print(json.dumps(sorted(set(sys.modules) - before)))")
-    r = subprocess.run([sys.executable, "-I", "-c", code], capture_output=True, text=True, timeout=60)
+    code = (
+        f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); before = set(sys.modules); "
+        "import datagen.progress; print(json.dumps(sorted(set(sys.modules) - before)))"
+    )
+    r = subprocess.run(
+        [sys.executable, "-I", "-c", code], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0, r.stderr
     loaded = json.loads(r.stdout)
-    foreign = [m for m in loaded if m.split(".")[0] not in sys.stdlib_module_names and m.split(".")[0] != "datagen"]
+    foreign = [
+        m
+        for m in loaded
+        if m.split(".")[0] not in sys.stdlib_module_names and m.split(".")[0] != "datagen"
+    ]
     assert not foreign, foreign
     assert set(m for m in loaded if m.startswith("datagen")) == {"datagen", "datagen.progress"}

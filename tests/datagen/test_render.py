@@ -21,13 +21,18 @@ from datagen.blender import render as R
 from datagen.blender import scene as S
 from datagen.settings import RenderSettings
 
-SETTINGS = RenderSettings(views=6, resolution=96, samples=16, n_points=3000, n_surface=3000, randomize_lights=True)
+SETTINGS = RenderSettings(
+    views=6, resolution=96, samples=16, n_points=3000, n_surface=3000, randomize_lights=True
+)
 FILES = ("params.json", "mesh.ply", "cameras.json", "points.npz", "pointcloud.npz")
 
 
 def _sphere() -> tuple[dict, trimesh.Trimesh]:
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
-    params = {"class": "sphere", "material": {"base_color": [0.7, 0.3, 0.2], "roughness": 0.4, "texture": "none"}}
+    params = {
+        "class": "sphere",
+        "material": {"base_color": [0.7, 0.3, 0.2], "roughness": 0.4, "texture": "none"},
+    }
     return params, m
 
 
@@ -45,7 +50,10 @@ def rendered(renderer, tmp_path_factory):
     out = {}
     out["chair"] = (root / "chair", renderer.render_instance("chair", 3, SETTINGS, root / "chair"))
     params, mesh = _sphere()
-    out["sphere"] = (root / "sphere", renderer.render_instance("sphere", 5, SETTINGS, root / "sphere", mesh=mesh, params=params))
+    out["sphere"] = (
+        root / "sphere",
+        renderer.render_instance("sphere", 5, SETTINGS, root / "sphere", mesh=mesh, params=params),
+    )
     return out
 
 
@@ -56,7 +64,9 @@ def _instance(path: Path) -> ds.Instance:
 def _closest(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact point-to-triangle distances and the closest face of each point (libigl)."""
     d2, face, _ = igl.point_mesh_squared_distance(
-        np.ascontiguousarray(points, np.float64), np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+        np.ascontiguousarray(points, np.float64),
+        np.asarray(mesh.vertices, np.float64),
+        np.asarray(mesh.faces, np.int64),
     )
     return np.sqrt(d2), np.asarray(face)
 
@@ -67,7 +77,11 @@ def test_record_and_files(rendered, name) -> None:
     assert rec["status"] == "complete" and rec["views"] == SETTINGS.views
     # Every file is hashed (images too), keyed by its relative path; nothing else is in the folder.
     on_disk = {p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file()}
-    views = [f"{sub}/{i:06d}.{ext}" for i in range(SETTINGS.views) for sub, ext in (("rgb", "png"), ("depth", "exr"), ("normal", "exr"))]
+    views = [
+        f"{sub}/{i:06d}.{ext}"
+        for i in range(SETTINGS.views)
+        for sub, ext in (("rgb", "png"), ("depth", "exr"), ("normal", "exr"))
+    ]
     assert set(rec["sha256"]) == on_disk == set(FILES) | set(views)
     for f, digest in rec["sha256"].items():
         assert ds.sha256_file(path / f) == digest
@@ -112,8 +126,10 @@ def test_depth_backprojects_onto_mesh_and_normals_match(rendered, name) -> None:
         dist_all.append(dist)
         ang_all.append(np.degrees(np.arccos(cos)))
     dist, ang = np.concatenate(dist_all), np.concatenate(ang_all)
-    print(f"{name}: distance median {np.median(dist):.2e} p99 {np.percentile(dist, 99):.2e} max {dist.max():.2e}; "
-          f"normal angle mean {ang.mean():.4f} p99 {np.percentile(ang, 99):.4f} max {ang.max():.3f} deg")
+    print(
+        f"{name}: distance median {np.median(dist):.2e} p99 {np.percentile(dist, 99):.2e} max {dist.max():.2e}; "
+        f"normal angle mean {ang.mean():.4f} p99 {np.percentile(ang, 99):.4f} max {ang.max():.3f} deg"
+    )
     assert np.median(dist) < 1e-4
     assert np.percentile(dist, 99) < 1e-3
     assert ang.mean() < 2.0
@@ -169,7 +185,9 @@ def test_alpha_covers_visible_vertices_and_agrees_with_depth(rendered, name) -> 
         verts = mesh.vertices[inside]
         dirs = verts - eye
         dist = np.linalg.norm(dirs, axis=-1)
-        hits, ray_idx, _ = mesh.ray.intersects_location(np.broadcast_to(eye, dirs.shape), dirs / dist[:, None], multiple_hits=False)
+        hits, ray_idx, _ = mesh.ray.intersects_location(
+            np.broadcast_to(eye, dirs.shape), dirs / dist[:, None], multiple_hits=False
+        )
         first = np.full(len(verts), np.inf)
         first[ray_idx] = np.linalg.norm(hits - eye, axis=-1)
         visible = first >= dist * (1 - 1e-4)
@@ -180,8 +198,12 @@ def test_alpha_covers_visible_vertices_and_agrees_with_depth(rendered, name) -> 
         # may all miss it, so allow the 3x3 neighbourhood (a y-flip or transposed image still
         # fails: the masks would not overlap).
         padded = np.pad(alpha, 1)
-        neigh = np.max([padded[px[:, 1] + dy, px[:, 0] + dx] for dy in range(3) for dx in range(3)], axis=0)
-        assert np.all(neigh > 0), f"view {i}: {np.sum(neigh == 0)} visible vertices outside the mask"
+        neigh = np.max(
+            [padded[px[:, 1] + dy, px[:, 0] + dx] for dy in range(3) for dx in range(3)], axis=0
+        )
+        assert np.all(neigh > 0), (
+            f"view {i}: {np.sum(neigh == 0)} visible vertices outside the mask"
+        )
         assert np.mean(a > 0) > 0.9
 
 
@@ -219,7 +241,9 @@ def test_same_seed_same_bytes(renderer, rendered, tmp_path) -> None:
     assert again["sha256"] == rec["sha256"]
     for sub in ("rgb", "depth", "normal"):
         for f in sorted((path / sub).iterdir()):
-            assert f.read_bytes() == (tmp_path / "again" / sub / f.name).read_bytes(), f"{sub}/{f.name} differs"
+            assert f.read_bytes() == (tmp_path / "again" / sub / f.name).read_bytes(), (
+                f"{sub}/{f.name} differs"
+            )
     other = renderer.render_instance("chair", 4, SETTINGS, tmp_path / "other")
     assert other["sha256"]["mesh.ply"] != rec["sha256"]["mesh.ply"]
 
@@ -236,8 +260,15 @@ def test_scene_is_reused_without_leaks(renderer, tmp_path) -> None:
 
 def test_background_colour_and_forced_texture(renderer, tmp_path) -> None:
     params, mesh = _sphere()
-    settings = RenderSettings(views=2, resolution=48, samples=4, background=(1.0, 1.0, 1.0), texture="checker",
-                              n_points=100, n_surface=100)
+    settings = RenderSettings(
+        views=2,
+        resolution=48,
+        samples=4,
+        background=(1.0, 1.0, 1.0),
+        texture="checker",
+        n_points=100,
+        n_surface=100,
+    )
     renderer.render_instance("sphere", 2, settings, tmp_path / "bg", mesh=mesh, params=params)
     inst = _instance(tmp_path / "bg")
     assert inst.params()["render"]["textures"] == {"object": "checker"}
@@ -245,7 +276,9 @@ def test_background_colour_and_forced_texture(renderer, tmp_path) -> None:
         rgba, depth = inst.load_rgba(i), inst.load_depth(i)
         assert np.all(rgba[..., 3] == 255)
         fg = np.pad(depth > 0, 2)
-        near_fg = np.max([fg[dy : dy + 48, dx : dx + 48] for dy in range(5) for dx in range(5)], axis=0)
+        near_fg = np.max(
+            [fg[dy : dy + 48, dx : dx + 48] for dy in range(5) for dx in range(5)], axis=0
+        )
         # Away from silhouettes camera rays see exactly the white backdrop.
         assert np.all(rgba[~near_fg][:, :3] == 255)
         assert (depth > 0).sum() > 100
@@ -253,19 +286,37 @@ def test_background_colour_and_forced_texture(renderer, tmp_path) -> None:
 
 def test_room_frames(renderer, tmp_path) -> None:
     """A metric room: cameras and depth in metres (world), mesh and npz files canonical."""
-    floor = trimesh.creation.box((4.0, 3.0, 0.1), trimesh.transformations.translation_matrix((1.0, 0.5, 0.05)))
-    wall = trimesh.creation.box((0.1, 3.0, 2.4), trimesh.transformations.translation_matrix((-1.05, 0.5, 1.2)))
-    block = trimesh.creation.box((0.8, 0.6, 0.9), trimesh.transformations.translation_matrix((1.5, 0.2, 0.55)))
+    floor = trimesh.creation.box(
+        (4.0, 3.0, 0.1), trimesh.transformations.translation_matrix((1.0, 0.5, 0.05))
+    )
+    wall = trimesh.creation.box(
+        (0.1, 3.0, 2.4), trimesh.transformations.translation_matrix((-1.05, 0.5, 1.2))
+    )
+    block = trimesh.creation.box(
+        (0.8, 0.6, 0.9), trimesh.transformations.translation_matrix((1.5, 0.2, 0.55))
+    )
     room = trimesh.util.concatenate([floor, wall, block])
-    params = {"class": "room", "material": {"base_color": [0.5, 0.5, 0.45], "roughness": 0.7, "texture": "wave"}}
-    settings = RenderSettings(views=3, resolution=64, samples=4, sampler="hemisphere", elevation=(20.0, 70.0),
-                              n_points=500, n_surface=500)
+    params = {
+        "class": "room",
+        "material": {"base_color": [0.5, 0.5, 0.45], "roughness": 0.7, "texture": "wave"},
+    }
+    settings = RenderSettings(
+        views=3,
+        resolution=64,
+        samples=4,
+        sampler="hemisphere",
+        elevation=(20.0, 70.0),
+        n_points=500,
+        n_surface=500,
+    )
     renderer.render_instance("room", 0, settings, tmp_path / "room", mesh=room, params=params)
     inst = _instance(tmp_path / "room")
     lo, hi = room.bounds
     loc, scale = (lo + hi) / 2, (hi - lo).max()
     canonical = inst.load_mesh()
-    np.testing.assert_allclose(canonical.vertices * scale + loc, room.vertices, atol=1e-6 * scale)  # float32 PLY
+    np.testing.assert_allclose(
+        canonical.vertices * scale + loc, room.vertices, atol=1e-6 * scale
+    )  # float32 PLY
     np.testing.assert_allclose(canonical.extents.max(), 1.0)
     pts = inst.load_points()
     np.testing.assert_allclose(pts.loc, loc, rtol=1e-6)
@@ -301,24 +352,45 @@ def test_lights_denoise_and_progress(renderer, tmp_path) -> None:
     lighting = {}
     for seed in (1, 2):
         for rand in (False, True):
-            settings = RenderSettings(views=2, resolution=32, samples=4, randomize_lights=rand, denoise=(seed == 1 and rand),
-                                      n_points=100, n_surface=100)
+            settings = RenderSettings(
+                views=2,
+                resolution=32,
+                samples=4,
+                randomize_lights=rand,
+                denoise=(seed == 1 and rand),
+                n_points=100,
+                n_surface=100,
+            )
             out = tmp_path / f"l{seed}{rand}"
-            renderer.render_instance("sphere", seed, settings, out, mesh=mesh, params=params,
-                                     progress=lambda done, total: calls.append((done, total)))
+            renderer.render_instance(
+                "sphere",
+                seed,
+                settings,
+                out,
+                mesh=mesh,
+                params=params,
+                progress=lambda done, total: calls.append((done, total)),
+            )
             lighting[seed, rand] = _instance(out).params()["render"]["lighting"]
             assert _instance(out).load_rgba(0)[..., 3].max() == 255
     assert lighting[1, False] == lighting[2, False] == S.default_lighting().to_dict()
     assert lighting[1, True] != lighting[2, True]
-    assert lighting[1, True] == S.sample_lighting(np.random.default_rng([1, R.STREAM_LIGHTS])).to_dict()
+    assert (
+        lighting[1, True]
+        == S.sample_lighting(np.random.default_rng([1, R.STREAM_LIGHTS])).to_dict()
+    )
     assert calls == [(1, 2), (2, 2)] * 4
 
 
 def test_renderer_without_reset_is_isolated(renderer, rendered, tmp_path) -> None:
     """A second renderer in the same session (reset=False, as inside a user's Blender) renders its
     own scene only, and close() removes what it created."""
-    renderer.render_instance("chair", 3, RenderSettings(views=1, resolution=32, samples=1, n_points=100, n_surface=100),
-                             tmp_path / "first")  # leaves a chair loaded in the first renderer
+    renderer.render_instance(
+        "chair",
+        3,
+        RenderSettings(views=1, resolution=32, samples=1, n_points=100, n_surface=100),
+        tmp_path / "first",
+    )  # leaves a chair loaded in the first renderer
     before = S.datablock_counts()
     n_scenes = len(bpy.data.scenes)
     other = R.Renderer(reset=False)
@@ -349,15 +421,21 @@ def test_generated_room(renderer, tmp_path) -> None:
         assert abs(world.area_faces[labels == 2 + k].sum() / above - 1) < 0.02
     assert (labels == 0).any() and (labels == 1).any()
 
-    settings = RenderSettings(views=3, resolution=64, samples=4, elevation=(-30.0, 60.0), n_points=500, n_surface=500)
+    settings = RenderSettings(
+        views=3, resolution=64, samples=4, elevation=(-30.0, 60.0), n_points=500, n_surface=500
+    )
     renderer.render_instance("room", 0, settings, tmp_path / "room")
     inst = _instance(tmp_path / "room")
     doc = inst.params()
-    assert set(doc["render"]["textures"]) == {"floor", "wall"} | {f"object_{k}_{r['class']}" for k, r in enumerate(records)}
+    assert set(doc["render"]["textures"]) == {"floor", "wall"} | {
+        f"object_{k}_{r['class']}" for k, r in enumerate(records)
+    }
     np.testing.assert_allclose(doc["frame"]["loc"], params["loc"], atol=1e-9)
     np.testing.assert_allclose(doc["frame"]["scale"], params["scale"], rtol=1e-12)
     loc, scale = np.asarray(params["loc"]), params["scale"]
-    np.testing.assert_allclose(inst.load_mesh().vertices * scale + loc, world.vertices, atol=1e-6 * scale)
+    np.testing.assert_allclose(
+        inst.load_mesh().vertices * scale + loc, world.vertices, atol=1e-6 * scale
+    )
     for i, v in enumerate(inst.views()):
         d = v.c2w[:3, 3] - loc
         az = np.degrees(np.arctan2(d[1], d[0]))

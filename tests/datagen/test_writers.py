@@ -85,9 +85,16 @@ def test_exr_round_trips_through_openexr(tmp_path: Path, shape, compression: str
     depth.flat[0] = np.inf  # what Blender writes for background, before the renderer cleans it
     normal = rng.normal(size=(*shape, 3)).astype(np.float32)
     path = tmp_path / "x.exr"
-    ds.write_exr(path, {"Z": depth, "X": normal[..., 0], "Y": normal[..., 1], "A": -normal[..., 2]}, compression)
+    ds.write_exr(
+        path,
+        {"Z": depth, "X": normal[..., 0], "Y": normal[..., 1], "A": -normal[..., 2]},
+        compression,
+    )
     header, channels = _exr(path)
-    assert header["compression"] == {"zip": OpenEXR.ZIP_COMPRESSION, "none": OpenEXR.NO_COMPRESSION}[compression]
+    assert (
+        header["compression"]
+        == {"zip": OpenEXR.ZIP_COMPRESSION, "none": OpenEXR.NO_COMPRESSION}[compression]
+    )
     assert header["type"] == OpenEXR.scanlineimage
     assert sorted(channels) == ["A", "X", "Y", "Z"]
     assert all(c.dtype == np.float32 for c in channels.values())  # FLOAT, not HALF
@@ -102,7 +109,9 @@ def test_exr_round_trips_through_openexr(tmp_path: Path, shape, compression: str
 
 def test_exr_zip_compresses_a_depth_map_and_stores_noise_raw(tmp_path: Path) -> None:
     yy, xx = np.mgrid[:128, :128]
-    depth = np.where((xx - 64) ** 2 + (yy - 64) ** 2 < 40**2, 1.5 + 0.001 * xx, 0).astype(np.float32)
+    depth = np.where((xx - 64) ** 2 + (yy - 64) ** 2 < 40**2, 1.5 + 0.001 * xx, 0).astype(
+        np.float32
+    )
     zipped, raw = encode.exr_bytes({"Z": depth}), encode.exr_bytes({"Z": depth}, "none")
     assert len(zipped) < len(raw) / 10
     # Random bits do not shrink: such blocks are stored uncompressed (as OpenEXR does) and still read.
@@ -135,8 +144,12 @@ def test_ply_round_trips_through_trimesh_and_matches_its_export(tmp_path: Path) 
     np.testing.assert_array_equal(back.faces, m.faces)
     # Byte for byte what trimesh's own binary export wrote before (bar its comment line).
     theirs = m.export(file_type="ply", encoding="binary")
-    assert data == theirs.replace(b"comment https://github.com/mikedh/trimesh", b"comment neural-scenes")
-    ds.write_mesh(tmp_path / "m.ply", np.zeros((0, 3)), np.zeros((0, 3), int))  # an empty mesh is a mesh
+    assert data == theirs.replace(
+        b"comment https://github.com/mikedh/trimesh", b"comment neural-scenes"
+    )
+    ds.write_mesh(
+        tmp_path / "m.ply", np.zeros((0, 3)), np.zeros((0, 3), int)
+    )  # an empty mesh is a mesh
     assert b"element vertex 0\n" in (tmp_path / "m.ply").read_bytes()
 
 
@@ -190,7 +203,12 @@ def test_surface_samples_are_area_weighted_on_the_surface() -> None:
 
 def _views(n: int, W: int = 12, H: int = 10, **files) -> list[ds.View]:
     K = cv.K_from_fov(50, W, H)
-    return [InstanceWriter.view(i, K, cv.look_at([2.0, -1.0 + i, 1.0], [0, 0, 0]), W, H, 0.5, 4.0, **files) for i in range(n)]
+    return [
+        InstanceWriter.view(
+            i, K, cv.look_at([2.0, -1.0 + i, 1.0], [0, 0, 0]), W, H, 0.5, 4.0, **files
+        )
+        for i in range(n)
+    ]
 
 
 def _write_all(w: InstanceWriter, *, points: bool = True, rgb_by_hand: bool = False) -> dict:
@@ -218,7 +236,13 @@ def _write_all(w: InstanceWriter, *, points: bool = True, rgb_by_hand: bool = Fa
 
 
 def _dataset_with(root: Path, iid: str, record: dict) -> ds.Dataset:
-    doc = ds.new_manifest(seed=0, settings={}, classes=[iid.split("/")[0]], generator_version="t", blender_version=None)
+    doc = ds.new_manifest(
+        seed=0,
+        settings={},
+        classes=[iid.split("/")[0]],
+        generator_version="t",
+        blender_version=None,
+    )
     doc["instances"][iid] = record
     ds.atomic_write_json(root / ds.MANIFEST, doc)
     return ds.Dataset(root)
@@ -255,7 +279,9 @@ def test_selection_like_instance_without_points(tmp_path: Path) -> None:
     with new_instance(final) as w:
         w.write_params({})
         w.write_mesh(np.eye(3), [[0, 1, 2]])
-        w.write_pointcloud(ds.PointCloud(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), [1, 2, 3], 0.5))
+        w.write_pointcloud(
+            ds.PointCloud(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), [1, 2, 3], 0.5)
+        )
         for v in _views(1, depth=False, normal=False):
             w.write_view(v, rgba=np.zeros((v.height, v.width, 4), np.uint8))
         record = w.finish(seed=0)
@@ -271,7 +297,10 @@ def test_selection_like_instance_without_points(tmp_path: Path) -> None:
 
 def test_incomplete_or_failed_instances_never_appear(tmp_path: Path) -> None:
     final = tmp_path / "c" / "i"
-    with pytest.raises(ValueError, match=r"i-.*: the instance is incomplete, it lacks mesh\.ply, pointcloud\.npz or points\.npz"):
+    with pytest.raises(
+        ValueError,
+        match=r"i-.*: the instance is incomplete, it lacks mesh\.ply, pointcloud\.npz or points\.npz",
+    ):
         with new_instance(final) as w:
             w.write_params({})
             w.finish(seed=0)
@@ -291,12 +320,17 @@ def test_instance_writer_refuses_inconsistent_input(tmp_path: Path) -> None:
     (v,) = _views(1)
     with pytest.raises(ValueError, match=r"rgb image is \(3, 3, 4\), the view is \(10, 12, 4\)"):
         w.write_view(v, rgba=np.zeros((3, 3, 4), np.uint8))
-    with pytest.raises(ValueError, match=r"000000\.png: the view names this image, but it was neither given nor written"):
+    with pytest.raises(
+        ValueError,
+        match=r"000000\.png: the view names this image, but it was neither given nor written",
+    ):
         w.write_view(v)
     # An image that is not an RGBA 8-bit PNG of the view's size (Blender set to RGB, say).
     w.path(v.rgb).parent.mkdir(parents=True, exist_ok=True)
     Image.new("RGB", (12, 10)).save(w.path(v.rgb))
-    with pytest.raises(ValueError, match=r"12 x 10, 8-bit colour type 2; the format needs an 8-bit RGBA PNG"):
+    with pytest.raises(
+        ValueError, match=r"12 x 10, 8-bit colour type 2; the format needs an 8-bit RGBA PNG"
+    ):
         w.write_view(v, depth=np.zeros((10, 12)), normal=np.zeros((10, 12, 3)))
     with pytest.raises(ValueError, match=r"Out of range float values"):
         w.write_params({"x": float("nan")})
@@ -304,7 +338,11 @@ def test_instance_writer_refuses_inconsistent_input(tmp_path: Path) -> None:
 
 
 def test_view_files_names() -> None:
-    assert view_files(7) == {"rgb": "rgb/000007.png", "depth": "depth/000007.exr", "normal": "normal/000007.exr"}
+    assert view_files(7) == {
+        "rgb": "rgb/000007.png",
+        "depth": "depth/000007.exr",
+        "normal": "normal/000007.exr",
+    }
     assert view_files(0, depth=False, normal=False)["depth"] is None
 
 
