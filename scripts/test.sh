@@ -3,7 +3,7 @@
 #   1. the Blender-side suite (datagen + add-on) with bpy 4.5 LTS,
 #   2. the same suite with bpy 5.0 (API-change coverage),
 #   3. the torch-side suite (core),
-#   4. ruff.
+#   4. ruff (lint, and the formatting `ruff format` gives).
 # Fails if any of them fails; pytest's "no tests collected" counts as a failure.
 set -uo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -27,4 +27,5 @@ NS_TORCH_PYTHON="$root/.venv/bin/python" \
   run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q tests/datagen tests/addon "$@"
 run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
 run "ruff" .venv/bin/ruff check .
+run "ruff format" .venv/bin/ruff format --check .
 exit $status
