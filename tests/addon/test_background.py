@@ -268,14 +268,6 @@ def test_reconstruct_refuses_a_missing_checkpoint(addon, addon_prefs, tmp_path: 
         )
 
 
-def _datagen_cli_available() -> bool:
-    root = Path(__file__).resolve().parents[2]
-    return (root / "datagen" / "cli.py").is_file()
-
-
-@pytest.mark.skipif(
-    not _datagen_cli_available(), reason="python -m datagen render is not in the repo yet"
-)
 def test_render_dataset_from_the_operator(addon, addon_prefs, tmp_path: Path) -> None:
     """The real datagen CLI, run by the operator as a child with the extension's datagen."""
     addon_prefs.log_dir = str(tmp_path / "logs")

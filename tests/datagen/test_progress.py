@@ -70,7 +70,8 @@ def test_progress_line_format() -> None:
     assert P.parse_progress(P.progress_line(2, 0, "x")) == P.Progress(2, None, "x")  # 0: unknown
     with pytest.raises(ValueError, match="finite"):
         P.progress_line(math.nan, 3)
-    np = pytest.importorskip("numpy")
+    import numpy as np
+
     assert P.progress_line(np.int64(5), np.int64(8), "numpy") == "NS_PROGRESS 5 8 numpy"
     assert P.progress_line(np.float32(0.5), 1) == "NS_PROGRESS 0.5 1"
 
