@@ -23,6 +23,16 @@ optimizer and global RNG states. Validation runs under saved-and-restored RNG st
 and when it ran does not change training. A run killed after its checkpoint at iteration k and
 resumed therefore reaches bit-identical parameters to an uninterrupted run (same device, threads
 and library versions).
+
+Several processes (``torchrun --nproc-per-node N -m core train ...``, :mod:`core.distributed`):
+``batch_size`` is per process, each rank trains on its slice of the global batch of N x
+batch_size that one process would draw, in a DistributedDataParallel model whose batch norms use
+the global batch's statistics, so N processes follow one process with batch N x batch_size to
+float tolerance. Rank 0 alone validates (the others wait at a barrier), writes the out directory
+and shows progress; a checkpoint records the world size and every rank's RNG state, and resumes
+only under the same number of processes, as exactly as a single-process run. A collective that
+loses a rank (killed, or silent for ``NS_DIST_TIMEOUT`` seconds) ends every rank with a
+:class:`TrainingError` naming the checkpoint to resume.
 """
 
 from __future__ import annotations
@@ -44,6 +54,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from core import distributed
 from core.checkpoint import (
     BEST,
     LAST,
@@ -75,6 +86,8 @@ CONFIG = "config.json"
 #: Testing hook: after writing the checkpoint of this iteration, the process SIGKILLs itself
 #: (no cleanup, no flushing), the way a killed job dies.
 KILL_ENV = "NS_TEST_KILL_AFTER_CHECKPOINT"
+#: Under torchrun: the rank that :data:`KILL_ENV` kills (default 0).
+KILL_RANK_ENV = "NS_TEST_KILL_RANK"
 
 ProgressFn = Callable[[int, int, str], None]
 
@@ -236,7 +249,19 @@ class Trainer:
         self.out = Path(train.out)
         if train.threads:
             torch.set_num_threads(train.threads)
-        self.device = resolve_device(train.device)
+        # Under torchrun (WORLD_SIZE > 1): one rank of a data-parallel job; else rank 0 of 1.
+        self.dist = distributed.context()
+        self.device = self.dist.device(resolve_device(train.device))
+        if checkpoint is not None:
+            saved = int(checkpoint.get("distributed", {}).get("world_size", 1))
+            if saved != self.dist.world_size:
+                raise TrainingError(
+                    f"{self.out / LAST}: was trained by {saved} process(es) with batch "
+                    f"{train.batch_size} each; resume it with as many (torchrun "
+                    f"--nproc-per-node {saved}), not {self.dist.world_size}"
+                )
+        if self.dist.enabled:
+            self.dist.init(self.device)
         if self.device.type == "cuda":
             # cuDNN's autotuner may pick different (and non-deterministic) kernels per run, which
             # would break exact resume; plain PyTorch ops are deterministic on CUDA otherwise,
@@ -260,6 +285,8 @@ class Trainer:
         if self.val_set is not None and len(self.val_set) == 0:
             self.val_set = None
         self.model = self.spec.build_model(config).to(self.device)
+        if self.dist.enabled:
+            self.model = distributed.convert_batchnorm(self.model)
         self.optimizer = build_optimizer(self.model.parameters(), train)
         self.iteration = 0
         self.elapsed = 0.0
@@ -316,7 +343,8 @@ class Trainer:
         self.elapsed = float(doc.get("elapsed", 0.0))
         self.best = dict(doc["best"])
         self._acc = {"n": int(doc["log_accumulator"]["n"]), "sums": dict(doc["log_accumulator"]["sums"])}
-        set_rng_state(doc["rng"])
+        ranks = doc.get("rng_ranks")
+        set_rng_state(ranks[self.dist.rank] if self.dist.enabled and ranks else doc["rng"])
 
     # ------------------------------------------------------------------------------------------
     # Checkpoints and logs
@@ -345,7 +373,22 @@ class Trainer:
         if kind == "last":
             doc["optimizer"] = self.optimizer.state_dict()
             doc["rng"] = rng_state()
+        if self.dist.enabled:
+            doc["distributed"] = {"world_size": self.dist.world_size,
+                                  "global_batch_size": self.dist.world_size * int(self.train_config.batch_size or 1)}
         return doc
+
+    def _save_last(self) -> None:
+        """The "last" checkpoint, by rank 0; under DDP with every rank's RNG state in it, and
+        every rank waits until it is on disk."""
+        doc_rng = self.dist.all_gather_object(rng_state()) if self.dist.enabled else None
+        if self.dist.is_main:
+            doc = self.state("last")
+            if doc_rng is not None:
+                doc["rng_ranks"] = doc_rng
+            save_checkpoint(self.out / LAST, doc)
+            self._plot()
+        self.dist.barrier()
 
     def _prepare_out(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -410,8 +453,44 @@ class Trainer:
 
     def fit(self) -> dict[str, Any]:
         """Train up to ``train.iterations``; returns a summary (iterations, best, paths, speed)."""
+        if not self.dist.enabled:
+            return self._fit()
+        try:
+            summary = self._fit()
+        except Exception as e:
+            if not distributed.is_lost_peer(e):
+                raise
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise TrainingError(
+                f"rank {self.dist.rank} of {self.dist.world_size}: lost the other training processes "
+                f"at iteration {self.iteration + 1} ({first[:300]}); {self._resume_hint()}"
+            ) from None
+        self.dist.shutdown()
+        return summary
+
+    def _resume_hint(self) -> str:
+        if (self.out / LAST).exists():
+            return f"the checkpoint {self.out / LAST} resumes with --resume under the same torchrun command"
+        return "no checkpoint was written yet; start the run again"
+
+    def _prepare_out_all(self) -> None:
+        """Rank 0 prepares the out directory; every rank raises its error, if any."""
+        error = None
+        if self.dist.is_main:
+            try:
+                self._prepare_out()
+            except TrainingError as e:
+                error = str(e)
+                if not self.dist.enabled:
+                    raise
+        error = self.dist.broadcast_object(error)
+        if error is not None:
+            raise TrainingError(error)
+
+    def _fit(self) -> dict[str, Any]:
         tc = self.train_config
-        self._prepare_out()
+        dist = self.dist
+        self._prepare_out_all()
         start = self.iteration
         total = tc.iterations
         kill_at = os.environ.get(KILL_ENV)
@@ -419,9 +498,17 @@ class Trainer:
         stop = total
         if tc.max_seconds is not None and self.elapsed >= tc.max_seconds:
             stop = start  # the budget was spent before this session
-        sampler = StreamBatchSampler(
-            len(self.datasets["train"]), int(tc.batch_size or 1), tc.seed, start, stop
+        # Under DDP every rank draws the global batch (world x batch_size) one process would and
+        # keeps its slice of it.
+        sampler: Any = StreamBatchSampler(
+            len(self.datasets["train"]), int(tc.batch_size or 1) * dist.world_size, tc.seed, start, stop
         )
+        if dist.enabled:
+            sampler = distributed.ShardedBatchSampler(sampler, dist.rank, dist.world_size)
+            step_model: Any = torch.nn.parallel.DistributedDataParallel(
+                distributed.StepModule(self.model, self.spec.training_step),
+                device_ids=[self.device] if self.device.type == "cuda" else None,
+            )
         # A DataLoader without its own generator draws its worker base seed from the global
         # torch RNG, which would make a resumed run's RNG stream differ from an uninterrupted one.
         loader = DataLoader(
@@ -431,7 +518,7 @@ class Trainer:
         from tqdm import tqdm
 
         bar = tqdm(
-            total=total, initial=start, disable=not tc.progress_bar, file=sys.stderr,
+            total=total, initial=start, disable=not (tc.progress_bar and dist.is_main), file=sys.stderr,
             desc=f"train {self.spec.name}", dynamic_ncols=True,
         )
         session_start = time.perf_counter()
@@ -440,10 +527,15 @@ class Trainer:
         try:
             for batch in loader:
                 batch = to_device(batch, self.device)
-                loss, stats = self.spec.training_step(self.model, batch)
-                if not torch.isfinite(loss):
+                if dist.enabled:
+                    loss, stats = step_model(batch)
+                    global_loss, stats = self._global_stats(loss, stats)
+                else:
+                    loss, stats = self.spec.training_step(self.model, batch)
+                    global_loss = loss
+                if not torch.isfinite(global_loss):
                     raise TrainingError(
-                        f"the loss became {float(loss.detach())} at iteration {self.iteration + 1}; "
+                        f"the loss became {float(global_loss.detach())} at iteration {self.iteration + 1}; "
                         "lower --lr or check the dataset"
                     )
                 for group in self.optimizer.param_groups:
@@ -456,36 +548,41 @@ class Trainer:
                 self.iteration += 1
                 it = self.iteration
                 self.elapsed = elapsed0 + time.perf_counter() - session_start
-                self._accumulate({"loss": float(loss.detach()), **stats})
+                self._accumulate({"loss": float(global_loss.detach()), **stats})
                 bar.update(1)
                 out_of_time = tc.max_seconds is not None and self.elapsed >= tc.max_seconds
+                if dist.enabled and tc.max_seconds is not None:  # every rank stops together
+                    flag = torch.tensor([float(out_of_time)], device=self.device)
+                    out_of_time = bool(dist.all_reduce(flag, "max").item() > 0)
                 last = it == total or out_of_time
                 record: dict[str, Any] | None = None
                 if (tc.log_every and it % tc.log_every == 0) or last:
                     record = self._flush_accumulator()
                 if self.val_set is not None and ((tc.validate_every and it % tc.validate_every == 0) or last):
-                    metrics = self.validate()
                     record = record if record is not None else self._flush_accumulator()
-                    record.update({f"val_{k}": v for k, v in metrics.items()})
-                    value = metrics.get(self.spec.val_metric)
-                    if value is not None and _better(value, self.best["value"], self.spec.val_mode):
-                        self.best.update(value=value, iteration=it)
-                        save_checkpoint(self.out / BEST, self.state("best"))
-                if record is not None:
+                    if dist.is_main:  # the other ranks wait at the barrier below
+                        metrics = self.validate()
+                        record.update({f"val_{k}": v for k, v in metrics.items()})
+                        value = metrics.get(self.spec.val_metric)
+                        if value is not None and _better(value, self.best["value"], self.spec.val_mode):
+                            self.best.update(value=value, iteration=it)
+                            save_checkpoint(self.out / BEST, self.state("best"))
+                    dist.barrier()
+                if record is not None and dist.is_main:
                     self._log(record)
                     bar.set_postfix(loss=f"{record['loss']:.4g}")
                     if self.on_progress is not None:
                         self.on_progress(it, total, self._message(record))
                 if (tc.checkpoint_every and it % tc.checkpoint_every == 0) or last:
-                    save_checkpoint(self.out / LAST, self.state("last"))
-                    self._plot()
-                    if kill_at_it == it:
+                    self._save_last()
+                    if kill_at_it == it and dist.rank == int(os.environ.get(KILL_RANK_ENV, "0")):
                         os.kill(os.getpid(), signal.SIGKILL)
                 if out_of_time:
                     break
         finally:
             bar.close()
-        if start == stop:  # nothing to do (resumed a finished run): still leave a curve
+        self.best = dist.broadcast_object(self.best)  # rank 0 validated: every rank reports it
+        if start == stop and dist.is_main:  # nothing to do (resumed a finished run): still leave a curve
             self._plot()
         session = time.perf_counter() - session_start
         return {
@@ -497,6 +594,17 @@ class Trainer:
             "seconds": session,
             "iterations_per_second": (self.iteration - start) / session if session > 0 else 0.0,
         }
+
+    def _global_stats(self, loss: torch.Tensor, stats: dict[str, float]) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss and stats averaged over the ranks (one all-reduce): the global batch's loss,
+        as one process would log it (ratio stats such as IoU: the mean of the ranks')."""
+        keys = sorted(stats)
+        packed = torch.tensor([float(loss.detach()), *(float(stats[k]) for k in keys)],
+                              dtype=torch.float64, device=self.device)
+        self.dist.all_reduce(packed)
+        packed /= self.dist.world_size
+        values = packed.tolist()
+        return torch.tensor(values[0]), dict(zip(keys, values[1:], strict=True))
 
     def _accumulate(self, stats: dict[str, float]) -> None:
         self._acc["n"] += 1
