@@ -146,25 +146,38 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check_config(self)
         if self.optimizer is not None and self.optimizer not in OPTIMIZERS:
-            raise RegistryError(f"TrainConfig.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+            raise RegistryError(
+                f"TrainConfig.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}"
+            )
         if self.lr_schedule is not None and self.lr_schedule not in LR_SCHEDULES:
-            raise RegistryError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+            raise RegistryError(
+                f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
 
 
 OPTIMIZERS = ("adam", "adamw", "sgd")
 LR_SCHEDULES = ("constant", "step", "cosine")
 #: What an optimiser setting is when neither the user nor the method gives it.
 OPTIMISER_FALLBACKS: dict[str, Any] = {
-    "optimizer": "adam", "lr": 1e-4, "lr_schedule": "constant", "lr_step": 100_000, "lr_gamma": 0.1,
-    "weight_decay": 0.0, "batch_size": 32,
+    "optimizer": "adam",
+    "lr": 1e-4,
+    "lr_schedule": "constant",
+    "lr_step": 100_000,
+    "lr_gamma": 0.1,
+    "weight_decay": 0.0,
+    "batch_size": 32,
 }
 
 
 def resolve_optimiser(train: TrainConfig, spec: MethodSpec) -> TrainConfig:
     """``train`` with every optimiser setting filled: the user's value, else the method's
     ``train_defaults``, else :data:`OPTIMISER_FALLBACKS`."""
-    filled = {k: getattr(train, k) if getattr(train, k) is not None
-              else spec.train_defaults.get(k, OPTIMISER_FALLBACKS[k]) for k in OPTIMISER_FALLBACKS}
+    filled = {
+        k: getattr(train, k)
+        if getattr(train, k) is not None
+        else spec.train_defaults.get(k, OPTIMISER_FALLBACKS[k])
+        for k in OPTIMISER_FALLBACKS
+    }
     return replace(train, **filled)
 
 
@@ -183,14 +196,24 @@ def lr_at(train: TrainConfig, iteration: int) -> float:
     if train.lr_schedule == "step":
         return float(train.lr) * float(train.lr_gamma) ** (iteration // int(train.lr_step))
     if train.lr_schedule == "cosine":
-        return float(train.lr) * 0.5 * (1.0 + math.cos(math.pi * min(iteration, train.iterations) / train.iterations))
+        return (
+            float(train.lr)
+            * 0.5
+            * (1.0 + math.cos(math.pi * min(iteration, train.iterations) / train.iterations))
+        )
     return float(train.lr)
 
 
 #: TrainConfig fields that describe the run's environment, not the optimisation: a resumed run
 #: may change them without changing the result.
 RUNTIME_FIELDS = (
-    "iterations", "device", "out", "num_workers", "threads", "progress_bar", "max_seconds",
+    "iterations",
+    "device",
+    "out",
+    "num_workers",
+    "threads",
+    "progress_bar",
+    "max_seconds",
 )
 
 
@@ -276,8 +299,9 @@ class Trainer:
         from core.evaluate import check_inputs
 
         ids = dataset.split("train") + (dataset.split("val") if dataset.has_split("val") else [])
-        check_inputs([dataset.instance(i) for i in ids], self.spec.train_inputs,
-                     f"{self.spec.name} training")
+        check_inputs(
+            [dataset.instance(i) for i in ids], self.spec.train_inputs, f"{self.spec.name} training"
+        )
         self.datasets = self.spec.build_datasets(dataset, config, train)
         if len(self.datasets["train"]) == 0:
             raise TrainingError(f"{dataset.root}: the train split holds no instances")
@@ -319,14 +343,18 @@ class Trainer:
         other keys are an error, because changing them mid-run would make the result depend on
         where the run was interrupted. checkpoint: the already loaded document of ``path``.
         """
-        doc = checkpoint if checkpoint is not None else load_checkpoint(
-            path, method=method, require_kind="last"
+        doc = (
+            checkpoint
+            if checkpoint is not None
+            else load_checkpoint(path, method=method, require_kind="last")
         )
         spec = get_method(doc["method"])
         train_dict = dict(doc["train_config"])
         for key, value in (overrides or {}).items():
             if key not in RUNTIME_FIELDS:
-                raise CheckpointError(path, f"{key!r} cannot change when resuming (only {RUNTIME_FIELDS})")
+                raise CheckpointError(
+                    path, f"{key!r} cannot change when resuming (only {RUNTIME_FIELDS})"
+                )
             train_dict[key] = value
         train = config_from_dict(TrainConfig, train_dict, f"{path} train_config")
         config = config_from_dict(spec.config_cls, doc["method_config"], f"{path} method_config")
@@ -342,7 +370,10 @@ class Trainer:
         self.iteration = int(doc["iteration"])
         self.elapsed = float(doc.get("elapsed", 0.0))
         self.best = dict(doc["best"])
-        self._acc = {"n": int(doc["log_accumulator"]["n"]), "sums": dict(doc["log_accumulator"]["sums"])}
+        self._acc = {
+            "n": int(doc["log_accumulator"]["n"]),
+            "sums": dict(doc["log_accumulator"]["sums"]),
+        }
         ranks = doc.get("rng_ranks")
         set_rng_state(ranks[self.dist.rank] if self.dist.enabled and ranks else doc["rng"])
 
@@ -374,8 +405,10 @@ class Trainer:
             doc["optimizer"] = self.optimizer.state_dict()
             doc["rng"] = rng_state()
         if self.dist.enabled:
-            doc["distributed"] = {"world_size": self.dist.world_size,
-                                  "global_batch_size": self.dist.world_size * int(self.train_config.batch_size or 1)}
+            doc["distributed"] = {
+                "world_size": self.dist.world_size,
+                "global_batch_size": self.dist.world_size * int(self.train_config.batch_size or 1),
+            }
         return doc
 
     def _save_last(self) -> None:
@@ -501,7 +534,11 @@ class Trainer:
         # Under DDP every rank draws the global batch (world x batch_size) one process would and
         # keeps its slice of it.
         sampler: Any = StreamBatchSampler(
-            len(self.datasets["train"]), int(tc.batch_size or 1) * dist.world_size, tc.seed, start, stop
+            len(self.datasets["train"]),
+            int(tc.batch_size or 1) * dist.world_size,
+            tc.seed,
+            start,
+            stop,
         )
         if dist.enabled:
             sampler = distributed.ShardedBatchSampler(sampler, dist.rank, dist.world_size)
@@ -512,14 +549,20 @@ class Trainer:
         # A DataLoader without its own generator draws its worker base seed from the global
         # torch RNG, which would make a resumed run's RNG stream differ from an uninterrupted one.
         loader = DataLoader(
-            self.datasets["train"], batch_sampler=sampler, num_workers=tc.num_workers,
+            self.datasets["train"],
+            batch_sampler=sampler,
+            num_workers=tc.num_workers,
             generator=torch.Generator().manual_seed(tc.seed),
         )
         from tqdm import tqdm
 
         bar = tqdm(
-            total=total, initial=start, disable=not (tc.progress_bar and dist.is_main), file=sys.stderr,
-            desc=f"train {self.spec.name}", dynamic_ncols=True,
+            total=total,
+            initial=start,
+            disable=not (tc.progress_bar and dist.is_main),
+            file=sys.stderr,
+            desc=f"train {self.spec.name}",
+            dynamic_ncols=True,
         )
         session_start = time.perf_counter()
         elapsed0 = self.elapsed
@@ -558,13 +601,17 @@ class Trainer:
                 record: dict[str, Any] | None = None
                 if (tc.log_every and it % tc.log_every == 0) or last:
                     record = self._flush_accumulator()
-                if self.val_set is not None and ((tc.validate_every and it % tc.validate_every == 0) or last):
+                if self.val_set is not None and (
+                    (tc.validate_every and it % tc.validate_every == 0) or last
+                ):
                     record = record if record is not None else self._flush_accumulator()
                     if dist.is_main:  # the other ranks wait at the barrier below
                         metrics = self.validate()
                         record.update({f"val_{k}": v for k, v in metrics.items()})
                         value = metrics.get(self.spec.val_metric)
-                        if value is not None and _better(value, self.best["value"], self.spec.val_mode):
+                        if value is not None and _better(
+                            value, self.best["value"], self.spec.val_mode
+                        ):
                             self.best.update(value=value, iteration=it)
                             save_checkpoint(self.out / BEST, self.state("best"))
                     dist.barrier()
@@ -582,7 +629,9 @@ class Trainer:
         finally:
             bar.close()
         self.best = dist.broadcast_object(self.best)  # rank 0 validated: every rank reports it
-        if start == stop and dist.is_main:  # nothing to do (resumed a finished run): still leave a curve
+        if (
+            start == stop and dist.is_main
+        ):  # nothing to do (resumed a finished run): still leave a curve
             self._plot()
         session = time.perf_counter() - session_start
         return {
@@ -595,12 +644,17 @@ class Trainer:
             "iterations_per_second": (self.iteration - start) / session if session > 0 else 0.0,
         }
 
-    def _global_stats(self, loss: torch.Tensor, stats: dict[str, float]) -> tuple[torch.Tensor, dict[str, float]]:
+    def _global_stats(
+        self, loss: torch.Tensor, stats: dict[str, float]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         """The loss and stats averaged over the ranks (one all-reduce): the global batch's loss,
         as one process would log it (ratio stats such as IoU: the mean of the ranks')."""
         keys = sorted(stats)
-        packed = torch.tensor([float(loss.detach()), *(float(stats[k]) for k in keys)],
-                              dtype=torch.float64, device=self.device)
+        packed = torch.tensor(
+            [float(loss.detach()), *(float(stats[k]) for k in keys)],
+            dtype=torch.float64,
+            device=self.device,
+        )
         self.dist.all_reduce(packed)
         packed /= self.dist.world_size
         values = packed.tolist()

@@ -67,8 +67,14 @@ def _float_in(low: float | None = None, high: float | None = None):
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if value != value or (low is not None and value < low) or (high is not None and value > high):
-            bounds = f"[{low if low is not None else '-inf'}, {high if high is not None else 'inf'}]"
+        if (
+            value != value
+            or (low is not None and value < low)
+            or (high is not None and value > high)
+        ):
+            bounds = (
+                f"[{low if low is not None else '-inf'}, {high if high is not None else 'inf'}]"
+            )
             raise argparse.ArgumentTypeError(f"must be in {bounds}, got {text}")
         return value
 
@@ -108,7 +114,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, text + (error_line(message) + "\n" if self.protocol else ""))
 
 
-def build_parser(prog: str = "python -m datagen", *, protocol: bool = False) -> argparse.ArgumentParser:
+def build_parser(
+    prog: str = "python -m datagen", *, protocol: bool = False
+) -> argparse.ArgumentParser:
     """The argument parser; ``protocol``: usage errors also print an ``NS_ERROR`` line."""
     d, s = _DEFAULT_JOB, _DEFAULT_SETTINGS
     parser = _Parser(
@@ -117,8 +125,11 @@ def build_parser(prog: str = "python -m datagen", *, protocol: bool = False) -> 
         "datasets with exact ground truth (see docs/DATAGEN.md).",
         protocol=protocol,
     )
-    sub = parser.add_subparsers(dest="command", metavar="{render,export,preview}",
-                                parser_class=functools.partial(_Parser, protocol=protocol))
+    sub = parser.add_subparsers(
+        dest="command",
+        metavar="{render,export,preview}",
+        parser_class=functools.partial(_Parser, protocol=protocol),
+    )
     sub.required = True
 
     r = sub.add_parser(
@@ -130,72 +141,212 @@ def build_parser(prog: str = "python -m datagen", *, protocol: bool = False) -> 
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     r.set_defaults(parser=r)  # usage errors found after parsing name the subcommand
-    r.add_argument("out", metavar="OUT", type=Path, nargs="?",
-                   help="dataset folder (created; resumed if it exists)")
-    r.add_argument("--out", dest="out_option", type=Path, default=None, metavar="OUT",
-                   help="the same as the positional OUT")
+    r.add_argument(
+        "out",
+        metavar="OUT",
+        type=Path,
+        nargs="?",
+        help="dataset folder (created; resumed if it exists)",
+    )
+    r.add_argument(
+        "--out",
+        dest="out_option",
+        type=Path,
+        default=None,
+        metavar="OUT",
+        help="the same as the positional OUT",
+    )
     g = r.add_argument_group("what to render")
-    g.add_argument("--classes", default=",".join(d.classes),
-                   help="comma-separated object classes, or 'all'")
-    g.add_argument("--instances", type=_int_at_least(0), default=d.instances, metavar="N",
-                   help="instances per class")
-    g.add_argument("--rooms", type=_int_at_least(0), default=d.rooms, metavar="N",
-                   help="room scenes (class 'room': floor, walls and 3-8 objects)")
-    g.add_argument("--seed", type=_int_at_least(0), default=d.seed, metavar="S",
-                   help="root seed; each instance's seed derives from (S, class, index)")
+    g.add_argument(
+        "--classes", default=",".join(d.classes), help="comma-separated object classes, or 'all'"
+    )
+    g.add_argument(
+        "--instances",
+        type=_int_at_least(0),
+        default=d.instances,
+        metavar="N",
+        help="instances per class",
+    )
+    g.add_argument(
+        "--rooms",
+        type=_int_at_least(0),
+        default=d.rooms,
+        metavar="N",
+        help="room scenes (class 'room': floor, walls and 3-8 objects)",
+    )
+    g.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=d.seed,
+        metavar="S",
+        help="root seed; each instance's seed derives from (S, class, index)",
+    )
     g = r.add_argument_group("cameras and images")
-    g.add_argument("--views", type=_int_at_least(1), default=s.views, metavar="N", help="views per instance")
-    g.add_argument("--resolution", type=_int_at_least(8), default=s.resolution, metavar="PX",
-                   help="square image size in pixels")
-    g.add_argument("--samples", type=_int_at_least(1), default=s.samples, metavar="N",
-                   help="Cycles samples per pixel")
-    g.add_argument("--denoise", action=argparse.BooleanOptionalAction, default=s.denoise,
-                   help="denoise the RGB images (OpenImageDenoise)")
-    g.add_argument("--fov", type=_float_in(1.0, 170.0), default=s.fov, metavar="DEG",
-                   help="horizontal field of view")
-    g.add_argument("--sampler", choices=CAMERA_SAMPLERS, default=s.sampler,
-                   help="camera placement: uniform sphere, upper hemisphere, Fibonacci, SRN's spiral")
-    g.add_argument("--distance", type=_float_in(1e-3), nargs=2, default=list(s.distance),
-                   metavar=("MIN", "MAX"), help="camera distance range (unit-cube units for objects)")
-    g.add_argument("--elevation", type=_float_in(-90.0, 90.0), nargs=2, default=list(s.elevation),
-                   metavar=("MIN", "MAX"), help="camera elevation range, degrees above the ground plane")
-    g.add_argument("--jitter", type=_float_in(0.0), default=s.jitter, metavar="X",
-                   help="look-at point jitter, half-size of a cube")
-    g.add_argument("--spiral-turns", type=_float_in(0.0), default=s.spiral_turns, metavar="T",
-                   help="turns of the spiral sampler from pole to pole")
-    g.add_argument("--background", type=_float_in(0.0, 1.0), nargs=3, default=None,
-                   metavar=("R", "G", "B"), help="film colour (default: transparent RGBA)")
-    g.add_argument("--randomize-lights", action=argparse.BooleanOptionalAction,
-                   default=s.randomize_lights, help="random light rig per instance")
-    g.add_argument("--texture", choices=TEXTURES, default=s.texture,
-                   help="material texture ('random' lets each instance's parameters decide)")
+    g.add_argument(
+        "--views", type=_int_at_least(1), default=s.views, metavar="N", help="views per instance"
+    )
+    g.add_argument(
+        "--resolution",
+        type=_int_at_least(8),
+        default=s.resolution,
+        metavar="PX",
+        help="square image size in pixels",
+    )
+    g.add_argument(
+        "--samples",
+        type=_int_at_least(1),
+        default=s.samples,
+        metavar="N",
+        help="Cycles samples per pixel",
+    )
+    g.add_argument(
+        "--denoise",
+        action=argparse.BooleanOptionalAction,
+        default=s.denoise,
+        help="denoise the RGB images (OpenImageDenoise)",
+    )
+    g.add_argument(
+        "--fov",
+        type=_float_in(1.0, 170.0),
+        default=s.fov,
+        metavar="DEG",
+        help="horizontal field of view",
+    )
+    g.add_argument(
+        "--sampler",
+        choices=CAMERA_SAMPLERS,
+        default=s.sampler,
+        help="camera placement: uniform sphere, upper hemisphere, Fibonacci, SRN's spiral",
+    )
+    g.add_argument(
+        "--distance",
+        type=_float_in(1e-3),
+        nargs=2,
+        default=list(s.distance),
+        metavar=("MIN", "MAX"),
+        help="camera distance range (unit-cube units for objects)",
+    )
+    g.add_argument(
+        "--elevation",
+        type=_float_in(-90.0, 90.0),
+        nargs=2,
+        default=list(s.elevation),
+        metavar=("MIN", "MAX"),
+        help="camera elevation range, degrees above the ground plane",
+    )
+    g.add_argument(
+        "--jitter",
+        type=_float_in(0.0),
+        default=s.jitter,
+        metavar="X",
+        help="look-at point jitter, half-size of a cube",
+    )
+    g.add_argument(
+        "--spiral-turns",
+        type=_float_in(0.0),
+        default=s.spiral_turns,
+        metavar="T",
+        help="turns of the spiral sampler from pole to pole",
+    )
+    g.add_argument(
+        "--background",
+        type=_float_in(0.0, 1.0),
+        nargs=3,
+        default=None,
+        metavar=("R", "G", "B"),
+        help="film colour (default: transparent RGBA)",
+    )
+    g.add_argument(
+        "--randomize-lights",
+        action=argparse.BooleanOptionalAction,
+        default=s.randomize_lights,
+        help="random light rig per instance",
+    )
+    g.add_argument(
+        "--texture",
+        choices=TEXTURES,
+        default=s.texture,
+        help="material texture ('random' lets each instance's parameters decide)",
+    )
     g = r.add_argument_group("3D supervision")
-    g.add_argument("--points", type=_int_at_least(1), default=s.n_points, metavar="N",
-                   help="occupancy samples in points.npz")
-    g.add_argument("--surface-points", type=_int_at_least(1), default=s.n_surface, metavar="N",
-                   help="surface samples in pointcloud.npz")
-    g.add_argument("--near-surface", type=_float_in(0.0, 1.0), default=s.near_surface_fraction,
-                   metavar="F", help="share of points.npz sampled near the surface")
-    g.add_argument("--near-surface-sigma", type=_float_in(0.0), default=s.near_surface_sigma,
-                   metavar="S", help="std. dev. of the near-surface offsets")
-    g.add_argument("--padding", type=_float_in(0.0), default=s.padding, metavar="P",
-                   help="points.npz samples the cube of side 1 + P")
+    g.add_argument(
+        "--points",
+        type=_int_at_least(1),
+        default=s.n_points,
+        metavar="N",
+        help="occupancy samples in points.npz",
+    )
+    g.add_argument(
+        "--surface-points",
+        type=_int_at_least(1),
+        default=s.n_surface,
+        metavar="N",
+        help="surface samples in pointcloud.npz",
+    )
+    g.add_argument(
+        "--near-surface",
+        type=_float_in(0.0, 1.0),
+        default=s.near_surface_fraction,
+        metavar="F",
+        help="share of points.npz sampled near the surface",
+    )
+    g.add_argument(
+        "--near-surface-sigma",
+        type=_float_in(0.0),
+        default=s.near_surface_sigma,
+        metavar="S",
+        help="std. dev. of the near-surface offsets",
+    )
+    g.add_argument(
+        "--padding",
+        type=_float_in(0.0),
+        default=s.padding,
+        metavar="P",
+        help="points.npz samples the cube of side 1 + P",
+    )
     g = r.add_argument_group("running")
-    g.add_argument("--workers", type=_int_at_least(1), default=1, metavar="W",
-                   help="parallel Blender worker processes")
-    g.add_argument("--shard", type=_shard, default=None, metavar="i/N",
-                   help="render only shard i of N (1-based) of the job's sorted instance list")
-    g.add_argument("--restart-every", type=_int_at_least(0), default=DEFAULT_RESTART_EVERY, metavar="K",
-                   help="replace each worker after K instances to bound Blender's memory (0: never)")
-    g.add_argument("--worker-python", default=None, metavar="PYTHON",
-                   help="interpreter with the bpy module for the workers (default: this one)")
-    g.add_argument("--no-progress", action="store_true", help="no progress bar or per-instance lines")
-    g.add_argument("--progress-lines", action="store_true",
-                   help="print 'NS_PROGRESS <done> <total> <message>' lines instead of a bar, and "
-                   "'NS_ERROR <message>' after an error (the Blender add-on's protocol; also on "
-                   "when NS_PROGRESS_PROTOCOL is set)")
-    g.add_argument("--dry-run", action="store_true",
-                   help="print the instances (id and seed) this run would render, and exit")
+    g.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=1,
+        metavar="W",
+        help="parallel Blender worker processes",
+    )
+    g.add_argument(
+        "--shard",
+        type=_shard,
+        default=None,
+        metavar="i/N",
+        help="render only shard i of N (1-based) of the job's sorted instance list",
+    )
+    g.add_argument(
+        "--restart-every",
+        type=_int_at_least(0),
+        default=DEFAULT_RESTART_EVERY,
+        metavar="K",
+        help="replace each worker after K instances to bound Blender's memory (0: never)",
+    )
+    g.add_argument(
+        "--worker-python",
+        default=None,
+        metavar="PYTHON",
+        help="interpreter with the bpy module for the workers (default: this one)",
+    )
+    g.add_argument(
+        "--no-progress", action="store_true", help="no progress bar or per-instance lines"
+    )
+    g.add_argument(
+        "--progress-lines",
+        action="store_true",
+        help="print 'NS_PROGRESS <done> <total> <message>' lines instead of a bar, and "
+        "'NS_ERROR <message>' after an error (the Blender add-on's protocol; also on "
+        "when NS_PROGRESS_PROTOCOL is set)",
+    )
+    g.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the instances (id and seed) this run would render, and exit",
+    )
 
     e = sub.add_parser(
         "export",
@@ -203,20 +354,41 @@ def build_parser(prog: str = "python -m datagen", *, protocol: bool = False) -> 
         description="Write DATASET in the layout of another tool into OUT (a new folder).",
     )
     e.add_argument("dataset", metavar="DATASET", type=Path)
-    e.add_argument("--format", required=True, choices=EXPORT_FORMATS,
-                   help="nerf: transforms_{train,val,test}.json; srn: SRN's rgb/pose/intrinsics; "
-                   "onet: Occupancy Networks / ConvONet / SAP; idr: IDR/DTU cameras.npz")
+    e.add_argument(
+        "--format",
+        required=True,
+        choices=EXPORT_FORMATS,
+        help="nerf: transforms_{train,val,test}.json; srn: SRN's rgb/pose/intrinsics; "
+        "onet: Occupancy Networks / ConvONet / SAP; idr: IDR/DTU cameras.npz",
+    )
     e.add_argument("out", metavar="OUT", type=Path)
-    e.add_argument("--split", choices=("train", "val", "test"), default=None,
-                   help="only the instances of this split (default: every complete instance)")
-    e.add_argument("--up-axis", choices=("z", "y"), default="z",
-                   help="y rotates the world to +Y up, (x, y, z) -> (x, z, -y), as ShapeNet-era code expects")
-    e.add_argument("--overwrite", action="store_true",
-                   help="replace a non-empty OUT (only once the new export is complete)")
-    e.add_argument("--option", "-o", action="append", default=[], metavar="KEY=VALUE",
-                   help="a format option, repeatable; VALUE is parsed as JSON when it can be "
-                   "(nerf: depth, background, val_fraction, test_fraction; srn: depth, background; "
-                   "onet: float16, mesh, y_up; idr: background, sphere_margin)")
+    e.add_argument(
+        "--split",
+        choices=("train", "val", "test"),
+        default=None,
+        help="only the instances of this split (default: every complete instance)",
+    )
+    e.add_argument(
+        "--up-axis",
+        choices=("z", "y"),
+        default="z",
+        help="y rotates the world to +Y up, (x, y, z) -> (x, z, -y), as ShapeNet-era code expects",
+    )
+    e.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a non-empty OUT (only once the new export is complete)",
+    )
+    e.add_argument(
+        "--option",
+        "-o",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a format option, repeatable; VALUE is parsed as JSON when it can be "
+        "(nerf: depth, background, val_fraction, test_fraction; srn: depth, background; "
+        "onet: float16, mesh, y_up; idr: background, sphere_margin)",
+    )
 
     p = sub.add_parser(
         "preview",
@@ -224,12 +396,27 @@ def build_parser(prog: str = "python -m datagen", *, protocol: bool = False) -> 
         description="Write preview PNGs of DATASET and print their paths.",
     )
     p.add_argument("dataset", metavar="DATASET", type=Path)
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="output folder (default: DATASET/preview)")
-    p.add_argument("--instances", type=_int_at_least(1), default=8, metavar="N",
-                   help="at most N instances (round-robin over the classes)")
-    p.add_argument("--views", type=_int_at_least(1), default=6, metavar="N",
-                   help="at most N views per instance on the contact sheet")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="output folder (default: DATASET/preview)",
+    )
+    p.add_argument(
+        "--instances",
+        type=_int_at_least(1),
+        default=8,
+        metavar="N",
+        help="at most N instances (round-robin over the classes)",
+    )
+    p.add_argument(
+        "--views",
+        type=_int_at_least(1),
+        default=6,
+        metavar="N",
+        help="at most N views per instance on the contact sheet",
+    )
     return parser
 
 
@@ -249,8 +436,10 @@ def _job_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         classes = [c.strip() for c in text.split(",") if c.strip()]
         unknown = [c for c in classes if c not in known]
         if not classes or unknown:
-            parser.error(f"argument --classes: unknown class {', '.join(map(repr, unknown)) or repr(text)} "
-                         f"(known: {', '.join(known)}, or 'all')")
+            parser.error(
+                f"argument --classes: unknown class {', '.join(map(repr, unknown)) or repr(text)} "
+                f"(known: {', '.join(known)}, or 'all')"
+            )
         classes = list(dict.fromkeys(classes))
     for name in ("distance", "elevation"):
         lo, hi = getattr(args, name)
@@ -283,8 +472,13 @@ def _job_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         )
     except ValueError as e:
         parser.error(str(e))
-    return JobSpec(classes=classes, instances=args.instances, rooms=args.rooms, seed=args.seed,
-                   settings=settings)
+    return JobSpec(
+        classes=classes,
+        instances=args.instances,
+        rooms=args.rooms,
+        seed=args.seed,
+        settings=settings,
+    )
 
 
 def _print_error(message: str, protocol: bool) -> None:
@@ -315,13 +509,19 @@ def _cmd_render(args: argparse.Namespace, in_process: bool | None, protocol: boo
     summary = render_dataset(args.out, job, options)
     print(summary.line())
     if summary.interrupted:
-        print(f"interrupted: {summary.complete} of {summary.planned} instances are complete; "
-              "run the same command again to resume", file=sys.stderr)
+        print(
+            f"interrupted: {summary.complete} of {summary.planned} instances are complete; "
+            "run the same command again to resume",
+            file=sys.stderr,
+        )
         return 128 + int(summary.interrupted)
     if summary.failed:
         first = next(iter(summary.failed.items()))
-        _print_error(f"{len(summary.failed)} instance(s) failed (first: {first[0]}: {first[1]}); "
-                     f"details in {args.out / 'manifest.json'}; rerun to retry them", protocol)
+        _print_error(
+            f"{len(summary.failed)} instance(s) failed (first: {first[0]}: {first[1]}); "
+            f"details in {args.out / 'manifest.json'}; rerun to retry them",
+            protocol,
+        )
         return 1
     return 0
 
@@ -342,7 +542,9 @@ def _parse_option(text: str) -> tuple[str, Any]:
 def _cmd_export(args: argparse.Namespace) -> int:
     options = dict(_parse_option(o) for o in args.option)
     for key, value in options.items():
-        if isinstance(value, list):  # JSON arrays (a background colour) as the tuples writers expect
+        if isinstance(
+            value, list
+        ):  # JSON arrays (a background colour) as the tuples writers expect
             options[key] = tuple(value)
     try:
         from .exporters import ExportError, UnknownOptionError, export
@@ -351,8 +553,15 @@ def _cmd_export(args: argparse.Namespace) -> int:
     try:
         # The exporter builds OUT in a temporary sibling and renames it when complete, so a failed
         # export leaves nothing behind.
-        out = export(args.dataset, args.format, args.out, split=args.split, up_axis=args.up_axis,
-                     overwrite=args.overwrite, **options)
+        out = export(
+            args.dataset,
+            args.format,
+            args.out,
+            split=args.split,
+            up_axis=args.up_axis,
+            overwrite=args.overwrite,
+            **options,
+        )
     except UnknownOptionError as e:  # an option the format does not take
         raise _CLIError(f"argument --option: {e}", code=2) from None
     except DatasetError:
@@ -368,12 +577,16 @@ def _cmd_preview(args: argparse.Namespace) -> int:
         from .preview import write_preview
     except ImportError as e:
         raise _CLIError(f"the preview writer (datagen.preview) is unavailable: {e}") from None
-    for p in write_preview(args.dataset, args.out, max_instances=args.instances, max_views=args.views):
+    for p in write_preview(
+        args.dataset, args.out, max_instances=args.instances, max_views=args.views
+    ):
         print(p)
     return 0
 
 
-def main(argv: list[str] | None = None, *, in_process: bool | None = None, prog: str | None = None) -> int:
+def main(
+    argv: list[str] | None = None, *, in_process: bool | None = None, prog: str | None = None
+) -> int:
     """Run one command; return the exit status (never raises SystemExit).
 
     ``in_process``: with one worker, render in this process instead of a worker subprocess. None

@@ -74,7 +74,9 @@ class RunOptions:
     workers: int = 1
     shard: tuple[int, int] | None = None  # (i, N), 1-based
     restart_every: int = 50  # instances per worker process; 0 = never restart
-    progress: str = "auto"  # "auto" (bar on a terminal, lines otherwise), "bar", "lines", "protocol", "none"
+    progress: str = (
+        "auto"  # "auto" (bar on a terminal, lines otherwise), "bar", "lines", "protocol", "none"
+    )
     in_process: bool = False  # render in this process (inside Blender's own Python)
     worker_python: str | None = None  # interpreter with bpy for the workers (default: this one)
     stream: IO[str] | None = None  # where progress and warnings go (default sys.stderr)
@@ -105,7 +107,11 @@ class RunSummary:
         return self.skipped + self.rendered
 
     def line(self) -> str:
-        mem = f", peak worker memory {self.peak_worker_rss_mb:.0f} MB" if self.peak_worker_rss_mb else ""
+        mem = (
+            f", peak worker memory {self.peak_worker_rss_mb:.0f} MB"
+            if self.peak_worker_rss_mb
+            else ""
+        )
         failed = f", {len(self.failed)} failed" if self.failed else ""
         return (
             f"{self.out}: {self.complete}/{self.planned} instances complete "
@@ -139,8 +145,14 @@ class _ProgressDisplay:
             except ImportError:  # Blender's bundled Python has no tqdm
                 self.mode = "lines"
                 return
-            self.bar = tqdm(total=total, initial=initial, unit="inst", file=stream, dynamic_ncols=True,
-                            desc="render")
+            self.bar = tqdm(
+                total=total,
+                initial=initial,
+                unit="inst",
+                file=stream,
+                dynamic_ncols=True,
+                desc="render",
+            )
 
     def views_per_s(self) -> float:
         dt = time.monotonic() - self.t0
@@ -160,11 +172,19 @@ class _ProgressDisplay:
             self.bar.set_postfix_str(f"{self.views_per_s():.1f} views/s", refresh=False)
             self.bar.update(1)
         elif self.mode == "protocol":
-            print(progress_line(self.count, self.total, f"{inst_id} {status}, {self.views_per_s():.1f} views/s"),
-                  file=self.stream, flush=True)
+            print(
+                progress_line(
+                    self.count, self.total, f"{inst_id} {status}, {self.views_per_s():.1f} views/s"
+                ),
+                file=self.stream,
+                flush=True,
+            )
         elif self.mode == "lines":
-            print(f"[{self.count}/{self.total}] {inst_id} {status} ({self.views_per_s():.1f} views/s)",
-                  file=self.stream, flush=True)
+            print(
+                f"[{self.count}/{self.total}] {inst_id} {status} ({self.views_per_s():.1f} views/s)",
+                file=self.stream,
+                flush=True,
+            )
 
     def note(self, text: str) -> None:
         if self.bar is not None:
@@ -228,8 +248,12 @@ def render_dataset(
             i, n = options.shard
             shard_lock = FileLock(out / shard_lock_name(i, n))
             if not shard_lock.acquire(blocking=False):
-                raise PipelineError(f"{out}: shard {i}/{n} is already being rendered by another process")
-        return _run(out, job, options, stream, mine, existing, warnings, options.shard is None, t0, run_job)
+                raise PipelineError(
+                    f"{out}: shard {i}/{n} is already being rendered by another process"
+                )
+        return _run(
+            out, job, options, stream, mine, existing, warnings, options.shard is None, t0, run_job
+        )
     finally:
         if shard_lock is not None:
             shard_lock.release()
@@ -256,7 +280,9 @@ def _run(
     for w in warnings:
         print(f"warning: {w}", file=stream)
     # The job's classes, not just this shard's, so every shard records the same list.
-    classes = sorted({p.class_name for p in plan(job)} | set(existing["classes"] if existing else []))
+    classes = sorted(
+        {p.class_name for p in plan(job)} | set(existing["classes"] if existing else [])
+    )
     base = existing or new_manifest(
         seed=job.seed,
         settings=job.settings.to_dict(),
@@ -324,7 +350,9 @@ def _run(
                     if summary.blender_version and not doc.get("blender_version"):
                         doc["blender_version"] = summary.blender_version
                     doc.setdefault("runs", []).append(_run_entry(options, summary))
-                    complete = sorted(i for i, r in doc["instances"].items() if r.get("status") == "complete")
+                    complete = sorted(
+                        i for i, r in doc["instances"].items() if r.get("status") == "complete"
+                    )
                     write_splits(out, assign_splits(complete, job.seed))
         finally:
             _restore_signal_handlers(old_handlers)
@@ -372,8 +400,16 @@ def _handle_result(
         progress.advance(inst.id, "complete", views)
     else:
         error = str(msg.get("error", "unknown error")).strip().splitlines() or ["unknown error"]
-        store.set_records({inst.id: {"seed": inst.seed, "status": "failed", "error": error[-1],
-                                     "traceback": msg.get("traceback")}})
+        store.set_records(
+            {
+                inst.id: {
+                    "seed": inst.seed,
+                    "status": "failed",
+                    "error": error[-1],
+                    "traceback": msg.get("traceback"),
+                }
+            }
+        )
         summary.failed[inst.id] = error[-1]
         progress.advance(inst.id, "FAILED", 0)
         progress.note(f"warning: {inst.id} (seed {inst.seed}) failed: {error[-1]}")
@@ -396,8 +432,10 @@ def _render_in_process(
         quiet = blender_stdout_silenced
     for inst in todo:
         with quiet():
-            msg = run_job(job_message(inst, out, job.settings),
-                          progress=lambda done, total, i=inst.id: progress.view_done(i))
+            msg = run_job(
+                job_message(inst, out, job.settings),
+                progress=lambda done, total, i=inst.id: progress.view_done(i),
+            )
         _handle_result(inst, msg, store, summary, progress, peaks)
 
 

@@ -71,8 +71,17 @@ def worker_command(python: str | None = None) -> list[str]:
     pkg = Path(__file__).resolve().parent.name
     if python is None and inside_blender():
         entry = Path(__file__).resolve().parent / "blender" / "entry.py"
-        return [sys.modules["bpy"].app.binary_path, "--background", "--factory-startup", "--python-exit-code", "1",
-                "--python", str(entry), "--", "--worker"]
+        return [
+            sys.modules["bpy"].app.binary_path,
+            "--background",
+            "--factory-startup",
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(entry),
+            "--",
+            "--worker",
+        ]
     return [python or sys.executable, "-m", f"{pkg}.blender.worker"]
 
 
@@ -102,7 +111,12 @@ class Worker:
         self.done = 0
         self.retiring = False
         self.tmp_root = make_owned_dir(tempfile.gettempdir(), WORKER_TMP_PREFIX)
-        env = {**env, "TMPDIR": str(self.tmp_root), "TEMP": str(self.tmp_root), "TMP": str(self.tmp_root)}
+        env = {
+            **env,
+            "TMPDIR": str(self.tmp_root),
+            "TEMP": str(self.tmp_root),
+            "TMP": str(self.tmp_root),
+        }
         try:
             self.proc = subprocess.Popen(
                 cmd,
@@ -215,7 +229,9 @@ class WorkerPool:
         self.workers.append(Worker(self.starts, self.cmd, self.env, self.events))
         self.starts += 1
 
-    def run(self, todo: list[PlannedInstance], job_for: Callable[[PlannedInstance], dict[str, Any]]) -> None:
+    def run(
+        self, todo: list[PlannedInstance], job_for: Callable[[PlannedInstance], dict[str, Any]]
+    ) -> None:
         """Render ``todo`` (``job_for(instance)`` makes its job message); return when every
         instance has ended. Raises :class:`PipelineError` when a worker cannot start. Call
         :meth:`stop` afterwards, also after an exception."""
@@ -244,9 +260,17 @@ class WorkerPool:
                     )
                 if w.job is not None:
                     inst, w.job = w.job, None
-                    self.on_reply(inst, {"type": "error", "error": (
-                        f"worker exited with code {w.proc.returncode} while rendering it; "
-                        f"last output: {w.tail_text(3)!r}"), "traceback": w.tail_text(40)})
+                    self.on_reply(
+                        inst,
+                        {
+                            "type": "error",
+                            "error": (
+                                f"worker exited with code {w.proc.returncode} while rendering it; "
+                                f"last output: {w.tail_text(3)!r}"
+                            ),
+                            "traceback": w.tail_text(40),
+                        },
+                    )
                 if pending and len(workers) < n_slots:
                     self._spawn()
                 continue
@@ -270,7 +294,9 @@ class WorkerPool:
                 # takes its place.
                 w.retire()
                 workers.remove(w)
-                self.retired[:] = [r for r in self.retired if r.out_thread.is_alive()]  # gone and cleaned up
+                self.retired[:] = [
+                    r for r in self.retired if r.out_thread.is_alive()
+                ]  # gone and cleaned up
                 self.retired.append(w)
                 if pending:
                     self._spawn()
@@ -305,6 +331,11 @@ class WorkerPool:
                 w, msg = self.events.get_nowait()
             except queue.Empty:
                 break
-            if msg and msg.get("type") in ("result",) and w.job is not None and msg.get("id") == w.job.id:
+            if (
+                msg
+                and msg.get("type") in ("result",)
+                and w.job is not None
+                and msg.get("id") == w.job.id
+            ):
                 inst, w.job = w.job, None
                 self.on_reply(inst, msg)
