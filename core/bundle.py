@@ -5,7 +5,7 @@
     <bundle>/
       bundle.json    method, source (dataset, instance, checkpoint), config, metrics, files,
                      conventions, frame "world", versions, seed (datagen.bundle.bundle_json)
-      mesh.ply       the reconstruction in the WORLD frame: canonical * scale + loc (points.npz)
+      mesh.ply       the reconstruction in the WORLD frame: canonical * scale + loc (Instance.frame)
       cameras.json   the source instance's views (same schema; image paths dropped, since the
                      images stay in the dataset)
       views/*.png    optional rendered views (image methods)
@@ -160,19 +160,17 @@ def write_bundle(
     """Write a bundle for one reconstructed instance; returns its directory.
 
     mesh: canonical-frame ``trimesh.Trimesh`` (moved to the world frame here, with loc and scale
-    from the instance, :func:`core.evaluate.instance_frame`), or None for a method that produces
+    from the instance, ``Instance.frame``), or None for a method that produces
     images only (then ``views`` must hold some). metrics/config/extras: plain values (NaN
     becomes null).
     views: optional rendered images written to ``views/<name>.png``. extra_files: more files
     (relative path -> bytes) listed under their stem in ``files``. An existing ``out_dir`` is
     replaced only when it is a bundle (:func:`check_bundle_out`), once the new one is complete.
     """
-    from core.evaluate import instance_frame
-
     out_dir = check_bundle_out(out_dir, dataset)
     if mesh is None and not views:
         raise ValueError(f"{instance.id}: a bundle needs a mesh or rendered views")
-    loc, scale = instance_frame(instance)
+    loc, scale = instance.frame()
     world = to_world(mesh, loc, scale) if mesh is not None else None
     with atomic_instance_dir(out_dir, is_bundle_dir, "reconstruction bundle") as tmp:
         files: dict[str, str] = {"cameras": CAMERAS}

@@ -38,12 +38,6 @@ EVAL_KIND = "neural-scenes-evaluation"
 # Inputs
 
 
-def instance_frame(instance: Instance) -> tuple[np.ndarray, float]:
-    """(loc (3,), scale) with world = canonical * scale + loc (``Instance.frame``: pointcloud.npz,
-    else points.npz, which an instance rendered from a Blender selection lacks)."""
-    return instance.frame()
-
-
 def _check_views(instance: Instance) -> None:
     views = instance.views()
     if not views:
@@ -217,7 +211,7 @@ def prepare(
     spec.check_reconstruction(config, options)
     check_inputs(instances, spec.reconstruct_inputs, f"{spec.name} reconstruct")
     for inst in instances:
-        instance_frame(inst)
+        inst.frame()  # a canonical frame (loc, scale) to place the result in the world
         views = inst.views()
         if preview_view is not None and views and preview_view >= len(views):
             raise DatasetError(
