@@ -20,7 +20,7 @@ py=.venv/bin/python
 export OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
 export ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=AVX2 ONEDNN_MAX_CPU_ISA=AVX2
 out="${NS_DEMO_OUT:-out/demo}"
-iterations="${NS_DEMO_ITERATIONS:-200}"
+iterations="${NS_DEMO_ITERATIONS:-100}"
 mkdir -p "$out"
 
 step() { printf '\n=== %s\n' "$*"; }
@@ -31,7 +31,7 @@ $py -m datagen render "$out/dataset" --classes chair,table,mug,lamp --instances 
 step "2/6 contact sheet and turntables"
 $py -m datagen preview "$out/dataset"
 
-step "3/6 train ONet for $iterations iterations (about 3 minutes)"
+step "3/6 train ONet for $iterations iterations (about 6 minutes on 2 cores)"
 resume=()
 [ -f "$out/onet/checkpoint.pt" ] && resume=(--resume)
 $py -m core train onet --dataset "$out/dataset" --out "$out/onet" "${resume[@]}" \
