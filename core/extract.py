@@ -21,6 +21,8 @@ better.
 
 from __future__ import annotations
 
+import time
+
 from collections.abc import Callable
 from typing import Literal
 
@@ -319,21 +321,24 @@ def extract_mesh(
     "mise": see mise(). "dense": evaluate every point of a grid of `resolution` points per axis
     (default resolution0 * 2^upsampling_steps + 1, the lattice MISE refines to). The returned
     mesh is not processed (vertices as extracted) and carries
-    metadata["n_evaluated"] and metadata["extraction"].
+    metadata["n_evaluated"], metadata["extraction"] and the seconds spent evaluating fn
+    (metadata["seconds_evaluate"]) and in marching cubes (metadata["seconds_marching_cubes"]).
     """
+    t0 = time.perf_counter()
     if method == "mise":
-        vertices, faces, n_evaluated = mise(
-            fn, resolution0, upsampling_steps, threshold, box_size, batch
-        )
+        values, n_evaluated = mise_grid(fn, resolution0, upsampling_steps, threshold, box_size, batch)
     elif method == "dense":
         if resolution is None:
             resolution = resolution0 * 2**upsampling_steps + 1
         values = dense_grid_values(fn, resolution, box_size, batch)
-        vertices, faces = marching_cubes(_logit(values), float(_logit(threshold)), box_size)
         n_evaluated = values.size
     else:
         raise ValueError(f"unknown extraction method {method!r}")
+    t1 = time.perf_counter()
+    vertices, faces = marching_cubes(_logit(values), float(_logit(threshold)), box_size)
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     mesh.metadata["n_evaluated"] = int(n_evaluated)
     mesh.metadata["extraction"] = method
+    mesh.metadata["seconds_evaluate"] = t1 - t0
+    mesh.metadata["seconds_marching_cubes"] = time.perf_counter() - t1
     return mesh

@@ -50,7 +50,7 @@ if TYPE_CHECKING:
 #: Method modules imported first, in this order (they register themselves when imported). Every
 #: other module of ``core.methods`` is imported afterwards too, so listing a module here only
 #: fixes the order and makes an import failure of a listed module an error rather than a warning.
-METHOD_MODULES: tuple[str, ...] = ("core.methods.onet_spec",)
+METHOD_MODULES: tuple[str, ...] = ("core.methods.onet_spec", "core.methods.convonet_spec")
 
 METHODS_PACKAGE = "core.methods"
 
