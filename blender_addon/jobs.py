@@ -435,25 +435,30 @@ def datagen_render_command(
 def core_reconstruct_command(
     python: str,
     *,
-    checkpoint: str | os.PathLike[str],
+    checkpoint: str | os.PathLike[str] | None,
     dataset: str | os.PathLike[str],
     instance: str,
     out: str | os.PathLike[str],
+    model: str | None = None,
     method: str | None = None,
     device: str | None = None,
     progress_lines: bool = True,
     extra: Sequence[str] = (),
 ) -> list[str]:
-    """``<python> -m core reconstruct --checkpoint CKPT --dataset DS --instance ID --out BUNDLE
+    """``<python> -m core reconstruct (--checkpoint CKPT | --model NAME) --dataset DS --instance ID --out BUNDLE
     [--progress-lines] [--method M] [--device D]`` (docs/CORE.md).
 
     With one ``--instance``, core writes the bundle into ``--out`` itself. ``--progress-lines``
     makes core print the protocol's NS_PROGRESS lines. ``method`` is passed only when given (the
-    checkpoint records it; core then checks they agree), ``device`` likewise.
+    checkpoint records it; core then checks they agree), ``device`` likewise. ``model`` names a
+    shipped model (``--model NAME``) and replaces ``checkpoint``.
     """
+    if (model is None) == (checkpoint is None):
+        raise ValueError("give exactly one of checkpoint and model")
+    which = ["--model", model] if model is not None else ["--checkpoint", str(checkpoint)]
     cmd = [
         python, "-m", "core", "reconstruct",
-        "--checkpoint", str(checkpoint),
+        *which,
         "--dataset", str(dataset),
         "--instance", instance,
         "--out", str(out),

@@ -338,9 +338,12 @@ class NS_OT_reconstruct(bpy.types.Operator):
                     Path("preferences"),
                     "set 'Python for core' (an interpreter with torch and core) in the add-on preferences",
                 )
-            ckpt = Path(_abspath(self.checkpoint))
-            if not self.checkpoint or not ckpt.is_file():
-                raise InputError(ckpt, "checkpoint file is missing")
+            model = self.model.strip() or None
+            ckpt: Path | None = None
+            if model is None:  # a shipped model's name is checked by core (its error is reported)
+                ckpt = Path(_abspath(self.checkpoint))
+                if not self.checkpoint or not ckpt.is_file():
+                    raise InputError(ckpt, "checkpoint file is missing (or name a shipped model)")
             dataset: Path | None = None
             if self.source != "SELECTION":
                 dataset = _require_dir(_abspath(self.dataset), "dataset folder")
@@ -380,6 +383,7 @@ class NS_OT_reconstruct(bpy.types.Operator):
                 cmd = jobs.core_reconstruct_command(
                     python,
                     checkpoint=ckpt,
+                    model=model,
                     dataset=dataset,
                     instance=instance,
                     out=out,

@@ -180,6 +180,14 @@ def reconstruct_props() -> dict[str, Any]:
             default="DATASET",
         ),
         "checkpoint": bpy.props.StringProperty(name="Checkpoint", subtype="FILE_PATH", default=""),
+        "model": bpy.props.StringProperty(
+            name="Shipped model",
+            description=(
+                "A trained model that ships with the project, used instead of Checkpoint "
+                "(e.g. convonet-objects; 'python -m core models' lists them)"
+            ),
+            default="",
+        ),
         "dataset": bpy.props.StringProperty(name="Dataset", subtype="DIR_PATH", default=""),
         "instance": bpy.props.StringProperty(
             name="Instance", description="<class>/<instance>", default=""

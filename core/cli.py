@@ -1,12 +1,14 @@
-"""``python -m core``: train, reconstruct, eval and export.
+"""``python -m core``: train, reconstruct, eval, export and the shipped models.
 
 ::
 
     python -m core train METHOD --dataset DS [--out DIR] [--iterations N] [--batch-size B]
                                 [--device auto|cpu|cuda] [--resume] [--seed S] [method options]
-    python -m core reconstruct --checkpoint CKPT [--dataset DS] (--instance ID ... | --split S)
-                               --out DIR [-o KEY=VALUE ...]
-    python -m core eval --checkpoint CKPT [--dataset DS] [--split test] --out DIR [-o KEY=VALUE ...]
+    python -m core reconstruct (--checkpoint CKPT [--dataset DS] | --model NAME --dataset DS)
+                               (--instance ID ... | --split S) --out DIR [-o KEY=VALUE ...]
+    python -m core eval (--checkpoint CKPT | --model NAME --dataset DS) [--dataset DS]
+                        [--split test] --out DIR [-o KEY=VALUE ...]
+    python -m core models   # the trained models that ship with the project (models/)
     python -m core export --bundle DIR [--dataset DS] --out DIR [--max-faces F] [--texture-size S]
 
 Errors in the input (a dataset that fails validation, a checkpoint of another method or format
@@ -357,11 +359,45 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
         "--views", type=_number(int, ge=0), nargs="+", help="source view indices to bake from"
     )
     ex.add_argument("--progress-lines", action="store_true")
+
+    sub.add_parser(
+        "models",
+        help="list the trained models that ship with the project (models/)",
+        description="Each shipped model with its method, training data and held-out scores, "
+        "from its model card (models/NAME/card.json). Use one with --model NAME.",
+    )
     return parser
 
 
+def cmd_models(args: argparse.Namespace) -> int:
+    from core.model_zoo import MODELS_DIR, available_models, read_card
+
+    names = available_models()
+    if not names:
+        print(f"no shipped models in {MODELS_DIR}")
+        return 0
+    for name in names:
+        card = read_card(name)
+        data = card.get("training_data", {})
+        scores = card.get("evaluation", {}).get("heldout", {}).get("mean", {})
+        score = ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if k in ("iou", "chamfer_l1"))
+        print(
+            f"{name}: {card.get('method')} ({card.get('summary', '')}); trained on "
+            f"{data.get('classes')} seed {data.get('seed')}, {card.get('iterations')} iterations"
+            + (f"; held-out {score}" if score else "")
+        )
+    return 0
+
+
 def _checkpoint_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, help="checkpoint.pt or model_best.pt")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", help="checkpoint.pt or model_best.pt")
+    which.add_argument(
+        "--model",
+        metavar="NAME",
+        help="a trained model that ships with the project (models/NAME; `python -m core models` "
+        "lists them); needs --dataset",
+    )
     p.add_argument(
         "--dataset", help="dataset directory (default: the checkpoint's training dataset)"
     )
@@ -497,6 +533,12 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.model is not None:
+        from core.model_zoo import model_path
+
+        if args.dataset is None:
+            raise CLIError(f"{args.command} --model {args.model}: --dataset is required")
+        args.checkpoint = str(model_path(args.model))
     trained = load_trained(args.checkpoint, args.device, method=args.method)
     dataset = _open_dataset(
         args.dataset, trained.checkpoint.get("dataset", {}).get("root"), args.command
@@ -604,6 +646,7 @@ COMMANDS = {
     "reconstruct": cmd_reconstruct,
     "eval": cmd_eval,
     "export": cmd_export,
+    "models": cmd_models,
 }
 
 
@@ -620,11 +663,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     from core.checkpoint import CheckpointError
     from core.device import DeviceError
+    from core.model_zoo import ModelZooError
     from core.registry import RegistryError
     from datagen.dataset import DatasetError
 
     errors: tuple[type[BaseException], ...] = (
         CLIError,
+        ModelZooError,
         DatasetError,
         CheckpointError,
         RegistryError,

@@ -331,15 +331,28 @@ def _mean_of(rows: list[dict[str, Any]]) -> dict[str, float | None]:
 def summarise(per: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """The eval summary: ``mean`` over the non-empty reconstructions, ``mean_penalised`` over all
     (an empty mesh counted at the worst-case values core.metrics gives it: distances sqrt(3),
-    IoU, normal consistency and F-scores 0), and ``n_empty``. One empty mesh would otherwise
+    IoU, normal consistency and F-scores 0), ``n_empty``, and ``per_class`` (the class of
+    ``<class>/<instance>``: its non-empty mean with its n_instances and n_empty). One empty mesh would otherwise
     dominate the Chamfer mean (sqrt(3) against a few hundredths), so the two are never mixed."""
     rows = list(per.values())
     kept = [m for m in rows if not m.get("empty_mesh")]
+    classes: dict[str, list[dict[str, Any]]] = {}
+    for iid, m in per.items():
+        classes.setdefault(iid.split("/", 1)[0], []).append(m)
+    per_class = {}
+    for cls, members in sorted(classes.items()):
+        nonempty = [m for m in members if not m.get("empty_mesh")]
+        per_class[cls] = {
+            **_mean_of(nonempty),
+            "n_instances": len(members),
+            "n_empty": len(members) - len(nonempty),
+        }
     return {
         "mean": _mean_of(kept),
         "mean_penalised": _mean_of(rows),
         "n_empty": len(rows) - len(kept),
         "n_instances": len(rows),
+        "per_class": per_class,
     }
 
 
@@ -371,6 +384,22 @@ def metrics_markdown(doc: dict[str, Any]) -> str:
             + " | ".join(cell(means.get(k)) for k, _ in columns)
             + " |"
         )
+    per_class = doc.get("per_class") or {}
+    class_rows = []
+    if len(per_class) > 1:
+        class_rows = [
+            "",
+            "Per class (means over each class's non-empty reconstructions):",
+            "",
+            "| class | " + " | ".join(t for _, t in columns) + " |",
+            rule,
+            *(
+                f"| {cls} ({row.get('n_instances', 0) - row.get('n_empty', 0)} non-empty) | "
+                + " | ".join(cell(row.get(k)) for k, _ in columns)
+                + " |"
+                for cls, row in per_class.items()
+            ),
+        ]
     notes = []
     if "mesh" in doc.get("produces", ("mesh",)):
         notes.append(
@@ -391,6 +420,7 @@ def metrics_markdown(doc: dict[str, Any]) -> str:
             head,
             rule,
             *rows,
+            *class_rows,
             "",
         ]
     )

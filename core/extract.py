@@ -22,7 +22,6 @@ better.
 from __future__ import annotations
 
 import time
-
 from collections.abc import Callable
 from typing import Literal
 
@@ -326,7 +325,9 @@ def extract_mesh(
     """
     t0 = time.perf_counter()
     if method == "mise":
-        values, n_evaluated = mise_grid(fn, resolution0, upsampling_steps, threshold, box_size, batch)
+        values, n_evaluated = mise_grid(
+            fn, resolution0, upsampling_steps, threshold, box_size, batch
+        )
     elif method == "dense":
         if resolution is None:
             resolution = resolution0 * 2**upsampling_steps + 1

@@ -130,7 +130,9 @@ class OccupancySpec(MethodSpec):
     def input_cloud(self, instance: Instance, config: Any, options: OccupancyOptions) -> np.ndarray:
         """The noisy subsample of the instance's surface points the model reconstructs from."""
         cloud = instance.load_pointcloud()  # rejects empty and NaN clouds, naming the file
-        check_input_cloud(cloud.points, instance.root / "pointcloud.npz", config.extraction.box_size)
+        check_input_cloud(
+            cloud.points, instance.root / "pointcloud.npz", config.extraction.box_size
+        )
         rng = np.random.default_rng(options.input_seed)
         return noisy_subsample(cloud.points, config.data.n_inputs, config.data.input_noise, rng)
 

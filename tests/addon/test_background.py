@@ -457,3 +457,41 @@ def test_selection_manifest_update_takes_the_manifest_lock(
         and "points.npz" not in rec["sha256"]
     )
     assert Dataset(out).instance_ids() == ["selection/first", "selection/second"]
+
+
+def test_reconstruct_the_selection_with_the_shipped_convonet(
+    addon, real_core, scratch: Path, tmp_path: Path
+) -> None:
+    """Issue 10: the Reconstruct panel's "Shipped model" runs the real core with the ConvONet that
+    ships in models/ (no training, no checkpoint path) on the selected box, and the imported mesh
+    is the box: a closed surface near the selection's faces."""
+    _cube_scene()
+    out = tmp_path / "bundle"
+    r = bpy.ops.ns.reconstruct(
+        model="convonet-objects", source="SELECTION", out=str(out), device="cpu", mode="WAIT",
+        timeout=240,
+    )  # fmt: skip
+    assert r == {"FINISHED"}, r
+    b = read_bundle(out)
+    assert b.method == "convonet"
+    (coll,) = [
+        c for c in bpy.context.scene.collection.children if c.name.startswith("convonet selection")
+    ]
+    (mesh,) = [o for o in coll.all_objects if o.type == "MESH"]
+    co = np.array([tuple(mesh.matrix_world @ p.co) for p in mesh.data.vertices])
+    lo, hi = np.array([-0.7, -0.7, 0.0]), np.array([1.3, 0.3, 1.0])
+    np.testing.assert_allclose(co.min(0), lo, atol=0.1)  # the box's extent, to 5 % of its length
+    np.testing.assert_allclose(co.max(0), hi, atol=0.1)
+    assert b.metrics["chamfer_l1"] < 0.03, b.metrics  # canonical units (the box's length is 1)
+    assert list(scratch.iterdir()) == []
+
+
+def test_reconstruct_reports_an_unknown_shipped_model(
+    addon, real_core, helpers, tmp_path: Path
+) -> None:
+    before = helpers.scene_fingerprint()
+    args = {k: v for k, v in real_core["args"].items() if k != "checkpoint"}
+    with pytest.raises(RuntimeError, match=r"no shipped model 'nope'.*available: convonet-objects"):
+        bpy.ops.ns.reconstruct(model="nope", out=str(tmp_path / "b"), **args)
+    assert helpers.scene_fingerprint() == before
+    assert not (tmp_path / "b").exists()

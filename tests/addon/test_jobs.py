@@ -335,6 +335,14 @@ def test_commands() -> None:
     assert jobs.core_reconstruct_command("py", checkpoint="c", dataset="d", instance="a/b", out="o", method="onet", device="cpu")[-4:] == [
         "--method", "onet", "--device", "cpu",
     ]  # fmt: skip
+    shipped = jobs.core_reconstruct_command(
+        "py", checkpoint=None, model="convonet-objects", dataset="/d", instance="a/b", out="/b"
+    )
+    assert shipped[4:6] == ["--model", "convonet-objects"] and "--checkpoint" not in shipped
+    with pytest.raises(ValueError, match="exactly one"):
+        jobs.core_reconstruct_command(
+            "py", checkpoint="c", model="m", dataset="d", instance="a/b", out="o"
+        )
     launcher = jobs.blender_script_launcher("/opt/blender", "/ext/datagen/blender/entry.py")
     assert launcher[0] == "/opt/blender" and launcher[-1] == "--" and "--background" in launcher
     env = jobs.child_env(["/ext", "/repo"], base={"PYTHONPATH": "/old"})
@@ -376,3 +384,8 @@ def test_commands_parse_with_the_real_clis() -> None:
     assert (ns.command, ns.checkpoint, ns.dataset, ns.instance, ns.out, ns.method, ns.device, ns.progress_lines) == (
         "reconstruct", "c.pt", "/d", ["chair/000001"], "/b", "onet", "cpu", True,
     )  # fmt: skip
+    cmd = jobs.core_reconstruct_command(
+        "py", checkpoint=None, model="convonet-objects", dataset="/d", instance="a/b", out="/b"
+    )
+    ns = core_cli.build_parser(None).parse_args(cmd[3:])
+    assert (ns.model, ns.checkpoint, ns.dataset) == ("convonet-objects", None, "/d")

@@ -232,6 +232,10 @@ def test_eval_summary_keeps_empty_meshes_apart() -> None:
     )
     assert "| b/0 (empty) |" in md and "| **mean** (2 non-empty) | 0.7000 | 0.0650 |" in md
     assert "(3 instances, 1 empty)" in md and "| penalised mean (all 3) | 0.4667 |" in md
+    # Per class: class a's mean over its two, class b with no non-empty mesh has no values.
+    assert s["per_class"]["a"]["iou"] == pytest.approx(0.7) and s["per_class"]["a"]["n_empty"] == 0
+    assert s["per_class"]["b"]["n_empty"] == 1 and s["per_class"]["b"]["iou"] is None
+    assert "| a (2 non-empty) | 0.7000 | 0.0650 |" in md and "| b (0 non-empty) | n/a |" in md
 
 
 def test_export_textures_a_bundle(trained: Path, tmp_path: Path, capsys) -> None:

@@ -75,7 +75,7 @@ def test_default_config_is_the_papers() -> None:
 
 
 def test_config_errors_name_the_field() -> None:
-    with pytest.raises(RegistryError, match="model.features"):
+    with pytest.raises(RegistryError, match=r"model\.features"):
         ConvONetModelConfig(features="planes")
     with pytest.raises(RegistryError, match="divisible by 2\\^3"):
         ConvONetModelConfig(plane_resolution=36)  # 4 levels halve it three times
@@ -100,8 +100,12 @@ def test_scatter_mean_and_max_equal_a_loop() -> None:
     values = torch.randn(2, 3, 40, generator=g, dtype=torch.float64)
     index = torch.randint(0, 12, (2, 40), generator=g)  # some cells empty, some crowded
     v, i = values.numpy(), index.numpy()
-    np.testing.assert_allclose(scatter_mean(values, index, 16).numpy(), _loop_reduce(v, i, 16, np.mean))
-    np.testing.assert_allclose(scatter_max(values, index, 16).numpy(), _loop_reduce(v, i, 16, np.max))
+    np.testing.assert_allclose(
+        scatter_mean(values, index, 16).numpy(), _loop_reduce(v, i, 16, np.mean)
+    )
+    np.testing.assert_allclose(
+        scatter_max(values, index, 16).numpy(), _loop_reduce(v, i, 16, np.max)
+    )
 
 
 def test_local_pooling_equals_a_loop_and_its_gradient_goes_to_the_max() -> None:
@@ -155,16 +159,28 @@ def test_a_feature_written_at_a_point_is_read_back_there(key: str) -> None:
     ).reshape(-1)
     torch.testing.assert_close(nearest, values[0, 0, index[0]])
     # Cell centres: the point written into a cell reads that cell's value bilinearly too.
-    cells = torch.stack(torch.meshgrid(*[torch.arange(r)] * dims, indexing="ij"), -1).reshape(-1, dims)
+    cells = torch.stack(torch.meshgrid(*[torch.arange(r)] * dims, indexing="ij"), -1).reshape(
+        -1, dims
+    )
     centres01 = (cells.float() + 0.5) / r
     centres = torch.zeros(1, len(cells), 3)
     axes = [0, 1, 2] if key == "grid" else list(PLANES[key])
     centres[0][:, axes] = (centres01 - 0.5) * (1 + PAD)
-    written = scatter_mean(torch.randn(1, 3, len(cells), generator=g), coordinate_to_index(
-        normalize_coordinate(centres, PAD, key), r), r**dims)
+    written = scatter_mean(
+        torch.randn(1, 3, len(cells), generator=g),
+        coordinate_to_index(normalize_coordinate(centres, PAD, key), r),
+        r**dims,
+    )
     read = sample_features(written.reshape((1, 3) + (r,) * dims), centres, PAD, key)
-    torch.testing.assert_close(read, written.gather(2, coordinate_to_index(
-        normalize_coordinate(centres, PAD, key), r)[:, None, :].expand(-1, 3, -1)))
+    torch.testing.assert_close(
+        read,
+        written.gather(
+            2,
+            coordinate_to_index(normalize_coordinate(centres, PAD, key), r)[:, None, :].expand(
+                -1, 3, -1
+            ),
+        ),
+    )
 
 
 def test_unets_keep_shape() -> None:
@@ -275,7 +291,11 @@ def test_train_reconstruct_eval_through_the_cli(
     for iid in test_ids:
         doc = json.loads((bundles / iid / "bundle.json").read_text())
         assert doc["method"] == "convonet"
-        assert set(doc["reconstruction"]["seconds_by_stage"]) >= {"encode", "evaluate", "marching_cubes"}
+        assert set(doc["reconstruction"]["seconds_by_stage"]) >= {
+            "encode",
+            "evaluate",
+            "marching_cubes",
+        }
     ev = tmp_path / "eval"
     assert main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(ev)]) == 0
     metrics = json.loads((ev / "metrics.json").read_text())

@@ -1,0 +1,268 @@
+"""Train, evaluate and ship the project's trained models (``models/<name>/``), with model cards.
+
+    .venv/bin/python scripts/ship_model.py run convonet-objects    # render, train, evaluate, ship
+    .venv/bin/python scripts/ship_model.py card convonet-objects   # evaluate and ship a finished run
+
+Every step is the project's own command (``python -m datagen render``, ``python -m core train``,
+``python -m core eval``), run as a subprocess exactly as the card records it, so anyone can rerun
+it from the card. ``run`` resumes: the render keeps finished instances and training continues
+from its checkpoint. Same seed, same result: the same thread count and AVX2 pins as the demo.
+
+A card (``card.json`` and ``README.md``) records: the commands, the training data (seed, classes,
+split sizes, the sha256 of the files training read), iterations, training wall time, the machine,
+and the evaluation table on held-out instances (the training dataset's test split, whose seeds
+training never saw, and the README demo's test split).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from core.model_zoo import CARD_FILE, CARD_KIND, MODEL_FILE, MODELS_DIR  # noqa: E402
+
+PY = ".venv/bin/python"
+#: The demo's environment pins (scripts/demo.sh): two threads, AVX2 kernels whatever the CPU.
+PINS = {
+    "OMP_NUM_THREADS": "2",
+    "MKL_NUM_THREADS": "2",
+    "ATEN_CPU_CAPABILITY": "avx2",
+    "MKL_CBWR": "AVX2",
+    "ONEDNN_MAX_CPU_ISA": "AVX2",
+}
+#: The README demo's dataset command (scripts/demo.sh step 1): its test split is held out.
+DEMO_RENDER = [
+    "-m", "datagen", "render", "out/demo/dataset", "--classes", "chair,table,mug,lamp",
+    "--instances", "6", "--views", "16", "--seed", "0",
+]  # fmt: skip
+
+MODELS: dict[str, dict[str, Any]] = {
+    "convonet-objects": {
+        "summary": "3-plane 64^2 ConvONet for chairs, tables, mugs and lamps from 3,000 noisy points",
+        "data": "out/train-objects",
+        "run": "out/models/convonet-objects",
+        # Seed 1: instance seeds derive from (root seed, class, index), so none of these is an
+        # instance of the demo's seed-0 dataset. One 64 px view each: training reads only
+        # points.npz (half near the surface, for thin lamp poles) and pointcloud.npz.
+        "render": [
+            "-m", "datagen", "render", "out/train-objects", "--classes", "chair,table,mug,lamp",
+            "--instances", "50", "--views", "1", "--resolution", "64", "--samples", "4",
+            "--seed", "1", "--near-surface", "0.5", "--workers", "2", "--no-progress",
+        ],
+        "train": [
+            "-m", "core", "train", "convonet", "--dataset", "out/train-objects",
+            "--out", "out/models/convonet-objects", "--iterations", "800",
+            "--validate-every", "100", "--checkpoint-every", "50", "--threads", "2",
+            "--batch-size", "16", "--lr", "5e-4", "--val-points", "20000", "--seed", "0",
+            "--model.features", "triplane", "--model.plane-resolution", "64",
+            "--no-progress-bar",
+        ],
+    },
+}  # fmt: skip
+
+
+def _run(argv: list[str]) -> None:
+    print("+", PY, " ".join(argv), flush=True)
+    subprocess.run([PY, *argv], cwd=ROOT, env={**os.environ, **PINS}, check=True)
+
+
+def machine() -> dict[str, Any]:
+    """What the card says about where training ran."""
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "gpu": None,
+        "threads": int(PINS["OMP_NUM_THREADS"]),
+        "platform": platform.platform(),
+    }
+
+
+def _evaluate(name: str, checkpoint: Path, dataset: str, out: Path) -> dict[str, Any]:
+    if out.exists():
+        shutil.rmtree(out)  # our own evaluation folder under the run (core eval refuses others)
+    _run(["-m", "core", "eval", "--checkpoint", str(checkpoint), "--dataset", dataset,
+          "--split", "test", "--out", str(out), "--threads", "2"])  # fmt: skip
+    metrics = json.loads((out / "metrics.json").read_text())
+    return {
+        "dataset": dataset,
+        "split": "test",
+        "command": f"{PY} -m core eval --model {name} --dataset {dataset} --split test --out OUT",
+        "n_instances": len(metrics["instances"]),
+        "n_empty": metrics["n_empty"],
+        "mean": metrics["mean"],
+        "mean_penalised": metrics["mean_penalised"],
+        "per_class": metrics["per_class"],
+        "instances": {k: v for k, v in metrics["instances"].items()},
+    }
+
+
+def card(name: str) -> dict[str, Any]:
+    """Evaluate the finished run of model ``name`` and write models/<name>/ (model, card)."""
+    import torch
+
+    from core.model_zoo import training_data_sha256
+    from datagen.dataset import Dataset
+
+    m = MODELS[name]
+    run = ROOT / m["run"]
+    best = run / "model_best.pt"
+    doc = torch.load(best, weights_only=True, map_location="cpu")
+    if not (ROOT / "out/demo/dataset/manifest.json").exists():
+        _run(DEMO_RENDER)
+    dataset = Dataset(ROOT / m["data"])
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    val = [(r["iteration"], r["val_iou"]) for r in log if "val_iou" in r]
+    evaluation = {
+        "heldout": _evaluate(name, best, m["data"], run / "eval-heldout"),
+        "demo": _evaluate(name, best, "out/demo/dataset", run / "eval-demo"),
+    }
+    last = torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")
+    doc_card = {
+        "kind": CARD_KIND,
+        "name": name,
+        "method": doc["method"],
+        "summary": m["summary"],
+        "commands": {
+            "render": [PY, *m["render"]],
+            "train": [PY, *m["train"]],
+            "ship": [PY, "scripts/ship_model.py", "run", name],
+            "environment": PINS,
+        },
+        "training_data": {
+            "dataset": m["data"],
+            "seed": dataset.seed,
+            "classes": dataset.manifest["classes"],
+            "splits": {s: len(dataset.split(s)) for s in ("train", "val", "test")},
+            "sha256": training_data_sha256(dataset),
+            "sha256_covers": "points.npz and pointcloud.npz of the train and val instances "
+            "(core.model_zoo.training_data_sha256)",
+        },
+        "iterations": int(last["iteration"]),
+        "best_iteration": int(doc["iteration"]),
+        "best_val_iou": doc["best"]["value"],
+        "val_curve": val,
+        "wall_time_s": round(float(last["elapsed"]), 1),
+        "machine": machine(),
+        "method_config": doc["method_config"],
+        "train_config": doc["train_config"],
+        "versions": doc["versions"],
+        "evaluation": evaluation,
+        "size_bytes": best.stat().st_size,
+    }
+    out = MODELS_DIR / name
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(best, out / MODEL_FILE)
+    if (run / "training_curve.png").exists():
+        shutil.copyfile(run / "training_curve.png", out / "training_curve.png")
+    (out / CARD_FILE).write_text(json.dumps(doc_card, indent=1, sort_keys=True) + "\n")
+    (out / "README.md").write_text(card_markdown(doc_card))
+    print(f"shipped {out}: {doc_card['size_bytes'] / 1e6:.1f} MB")
+    return doc_card
+
+
+def _table(ev: dict[str, Any]) -> list[str]:
+    cols = [("iou", "IoU"), ("chamfer_l1", "Chamfer-L1"), ("normal_consistency", "NC"),
+            ("fscore@0.01", "F@1%")]  # fmt: skip
+    lines = ["| | " + " | ".join(c[1] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
+    for cls, row in sorted(ev["per_class"].items()):
+        lines.append(f"| {cls} | " + " | ".join(f"{row[c[0]]:.4f}" for c in cols) + " |")
+    lines.append(
+        f"| **mean** ({ev['n_instances']}, {ev['n_empty']} empty) | "
+        + " | ".join(f"{ev['mean'][c[0]]:.4f}" for c in cols)
+        + " |"
+    )
+    return lines
+
+
+def card_markdown(c: dict[str, Any]) -> str:
+    d = c["training_data"]
+    mc = c["machine"]
+    env = " ".join(f"{k}={v}" for k, v in c["commands"]["environment"].items())
+    lines = [
+        f"# Model card: {c['name']}",
+        "",
+        f"{c['summary']} (method `{c['method']}`). Use it with "
+        f"`python -m core reconstruct --model {c['name']} --dataset DS --split test --out OUT`.",
+        "",
+        "## How it was made",
+        "",
+        "From the project root, with these environment pins: `" + env + "`",
+        "",
+        "```bash",
+        " ".join(c["commands"]["render"]),
+        " ".join(c["commands"]["train"]),
+        "```",
+        "",
+        f"(`{' '.join(c['commands']['ship'])}` runs both, resuming, then evaluates and writes "
+        "this folder.)",
+        "",
+        f"- Training data: `{d['dataset']}`, dataset seed {d['seed']}, classes "
+        f"{', '.join(d['classes'])}; {d['splits']['train']} train / {d['splits']['val']} val / "
+        f"{d['splits']['test']} test instances; sha256 `{d['sha256']}` ({d['sha256_covers']}).",
+        f"- {c['iterations']} iterations (batch {c['train_config']['batch_size']}, "
+        f"{c['train_config']['optimizer']} lr {c['train_config']['lr']}); the shipped weights "
+        f"are iteration {c['best_iteration']}'s, the best validation IoU "
+        f"({c['best_val_iou']:.4f}).",
+        f"- Training wall time {c['wall_time_s'] / 60:.1f} min on {mc['cpu']} "
+        f"({mc['threads']} threads of {mc['cores']} cores, no GPU), {mc['platform']}.",
+        f"- Versions: {', '.join(f'{k} {v}' for k, v in sorted(c['versions'].items()))}.",
+        f"- File: `{MODEL_FILE}`, {c['size_bytes'] / 1e6:.1f} MB (weights only).",
+        "",
+        "## Evaluation on held-out instances",
+        "",
+        "Canonical object frame (longest side 1), threshold "
+        f"{c['method_config']['extraction']['threshold']}, MISE 32^3 with 2 refinements, 3,000 "
+        "noisy input points (sigma 0.005); Chamfer-L1 = (accuracy + completeness) / 2, not x10.",
+        "",
+        f"Training dataset's test split (seed {d['seed']}, instances training never saw):",
+        "",
+        *_table(c["evaluation"]["heldout"]),
+        "",
+        "The README demo's test split (`out/demo/dataset`, seed 0):",
+        "",
+        *_table(c["evaluation"]["demo"]),
+        "",
+        f"Command: `{c['evaluation']['heldout']['command']}`.",
+        "",
+        "Validation IoU during training (iteration, IoU): "
+        + ", ".join(f"{i} {v:.3f}" for i, v in c["val_curve"])
+        + ".",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("action", choices=("run", "card"))
+    p.add_argument("name", choices=sorted(MODELS))
+    args = p.parse_args()
+    m = MODELS[args.name]
+    if args.action == "run":
+        _run(m["render"])
+        resume = ["--resume"] if (ROOT / m["run"] / "checkpoint.pt").exists() else []
+        _run([*m["train"], *resume])
+    card(args.name)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
