@@ -70,6 +70,10 @@ class ConvONetModelConfig:
     unet_filters: int = bounded(32, ge=1)  # 2D U-Net channels at full resolution
     unet3d_levels: int = bounded(3, ge=1)  # 3D U-Net levels
     unet3d_filters: int = bounded(32, ge=8)  # 3D U-Net channels at full resolution
+    # "group" (group norm / conv / ReLU, as published) or "none" (conv / ReLU): group norm's
+    # statistics span the whole volume, so only "none" gives a scene model whose sliding-window
+    # features equal the whole-scene ones (core.methods.convonet_scene).
+    unet3d_norm: str = "group"
     decoder_hidden: int = bounded(32, ge=1)
     decoder_blocks: int = bounded(5, ge=1)
     padding: float = bounded(0.1, ge=0)
@@ -79,6 +83,10 @@ class ConvONetModelConfig:
         if self.features not in FEATURES:
             raise RegistryError(
                 f"model.features must be one of {sorted(FEATURES)}, got {self.features!r}"
+            )
+        if self.unet3d_norm not in ("group", "none"):
+            raise RegistryError(
+                f"model.unet3d_norm must be 'group' or 'none', got {self.unet3d_norm!r}"
             )
         levels = self.unet3d_levels if self.features == "grid" else self.unet_depth
         reso = self.resolution
@@ -282,19 +290,22 @@ class UNet3d(nn.Module):
     max-pool between levels, nearest-neighbour upsampling + concatenation, a final 1x1x1 conv.
     (B, c_in, R, R, R) -> (B, c_out, R, R, R)."""
 
-    def __init__(self, c_in: int, c_out: int, levels: int = 3, filters: int = 32):
+    def __init__(
+        self, c_in: int, c_out: int, levels: int = 3, filters: int = 32, norm: str = "group"
+    ):
         super().__init__()
+        self.levels = levels
         widths = [filters * 2**i for i in range(levels)]
         self.down = nn.ModuleList()
         prev = c_in
         for w in widths:
             # pytorch-3dunet's encoder DoubleConv: its first conv goes to w / 2, but never narrower
             # than its input
-            self.down.append(_double_conv3d(prev, max(w // 2, prev), w))
+            self.down.append(_double_conv3d(prev, max(w // 2, prev), w, norm))
             prev = w
         self.merge = nn.ModuleList()
         for w in reversed(widths[:-1]):
-            self.merge.append(_double_conv3d(prev + w, w, w))
+            self.merge.append(_double_conv3d(prev + w, w, w, norm))
             prev = w
         self.final = nn.Conv3d(prev, c_out, kernel_size=1)
 
@@ -313,13 +324,27 @@ class UNet3d(nn.Module):
         return self.final(x)
 
 
-def _gcr(c_in: int, c_out: int) -> list[nn.Module]:
+def _gcr(c_in: int, c_out: int, norm: str) -> list[nn.Module]:
+    if norm == "none":  # local: a conv with its bias, then ReLU
+        return [nn.Conv3d(c_in, c_out, 3, padding=1), nn.ReLU()]
     groups = 8 if c_in % 8 == 0 else 1  # pytorch-3dunet falls back to 1 group when 8 do not divide
     return [nn.GroupNorm(groups, c_in), nn.Conv3d(c_in, c_out, 3, padding=1, bias=False), nn.ReLU()]
 
 
-def _double_conv3d(c_in: int, c_mid: int, c_out: int) -> nn.Sequential:
-    return nn.Sequential(*_gcr(c_in, c_mid), *_gcr(c_mid, c_out))
+def _double_conv3d(c_in: int, c_mid: int, c_out: int, norm: str = "group") -> nn.Sequential:
+    return nn.Sequential(*_gcr(c_in, c_mid, norm), *_gcr(c_mid, c_out, norm))
+
+
+def unet3d_radius(levels: int) -> int:
+    """An upper bound, in full-resolution voxels, on how far the output of :class:`UNet3d` at a
+    voxel can depend on its input: two 3x3x3 convolutions per level on the way down (2 * 2^i),
+    each 2x max-pool (2^i), and on the way up each nearest upsampling (2^(i+1)) and two
+    convolutions (2 * 2^i). A sliding window needs at least this margin around the voxels it
+    keeps (tests/core/test_convonet_scene.py checks the bound against a probe)."""
+    down = sum(2 * 2**i for i in range(levels))
+    pools = sum(2**i for i in range(1, levels))
+    up = sum(2 * 2**i + 2 ** (i + 1) for i in range(levels - 1))
+    return down + pools + up
 
 
 # --- encoder and decoder ----------------------------------------------------------------------
@@ -337,7 +362,15 @@ class LocalPoolPointnet(nn.Module):
         self.fc_c = nn.Linear(h, cfg.c_dim)
         if cfg.features == "grid":
             self.unets = nn.ModuleDict(
-                {"grid": UNet3d(cfg.c_dim, cfg.c_dim, cfg.unet3d_levels, cfg.unet3d_filters)}
+                {
+                    "grid": UNet3d(
+                        cfg.c_dim,
+                        cfg.c_dim,
+                        cfg.unet3d_levels,
+                        cfg.unet3d_filters,
+                        cfg.unet3d_norm,
+                    )
+                }
             )
         else:
             # One U-Net shared by the planes, as in the authors' code.
@@ -353,22 +386,29 @@ class LocalPoolPointnet(nn.Module):
             for k in cfg.keys
         }
 
-    def pool_local(self, index: dict[str, torch.Tensor], net: torch.Tensor) -> torch.Tensor:
+    def pool_local(
+        self, index: dict[str, torch.Tensor], net: torch.Tensor, size: int | None = None
+    ) -> torch.Tensor:
         """net (B, T, F) -> (B, T, F): each point gets the max over its cell's points, summed over
-        the feature maps."""
-        size = self.cfg.resolution ** (3 if self.cfg.features == "grid" else 2)
+        the feature maps (``size``: cells per map; default the model's own)."""
+        if size is None:
+            size = self.cfg.resolution ** (3 if self.cfg.features == "grid" else 2)
         values = net.transpose(1, 2)
         pooled = 0
         for idx in index.values():
             pooled = pooled + local_max(values, idx, size)
         return pooled.transpose(1, 2)
 
-    def point_features(self, p: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """p (B, T, 3) -> per-point features (B, T, C) and their cells."""
-        index = self.cell_indices(p)
+    def point_features(
+        self, p: torch.Tensor, index: dict[str, torch.Tensor] | None = None, size: int | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """p (B, T, 3) -> per-point features (B, T, C) and their cells (``index``: the cells of
+        another layout, e.g. a scene volume of ``size`` cells; default the model's own)."""
+        if index is None:
+            index = self.cell_indices(p)
         net = self.blocks[0](self.fc_pos(p))
         for block in self.blocks[1:]:
-            net = block(torch.cat([net, self.pool_local(index, net)], dim=2))
+            net = block(torch.cat([net, self.pool_local(index, net, size)], dim=2))
         return self.fc_c(net), index
 
     def forward(self, p: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -407,7 +447,11 @@ class LocalDecoder(nn.Module):
         return c.transpose(1, 2)
 
     def forward(self, p: torch.Tensor, features: dict[str, torch.Tensor]) -> torch.Tensor:
-        c = self.features_at(p, features)
+        return self.mlp(p, self.features_at(p, features))
+
+    def mlp(self, p: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Positions p (B, N, 3) as the network sees them and their features c (B, N, C) ->
+        logits (B, N)."""
         net = self.fc_p(p)
         for fc_c, block in zip(self.fc_c, self.blocks, strict=True):
             net = block(net + fc_c(c))
