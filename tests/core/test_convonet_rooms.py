@@ -1,0 +1,130 @@
+"""ConvONet for rooms: crops of the metric lattice, the training path agreeing with the
+sliding-window inference path, and the method through the real CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from core.cli import main
+from core.methods.convonet import ConvONetModelConfig
+from core.methods.convonet_scene import VolumeFrame, decode_volume, encode_volume
+from core.methods.convonet_scene_spec import (
+    ConvONetScene,
+    ConvONetSceneConfig,
+    RoomCropDataset,
+    SceneDataConfig,
+)
+from core.registry import RegistryError
+from datagen import dataset as ds
+
+
+def _config(**data) -> ConvONetSceneConfig:
+    model = ConvONetModelConfig(
+        features="grid", grid_resolution=8, c_dim=8, encoder_hidden=8, unet3d_levels=2,
+        unet3d_filters=8, unet3d_norm="none", decoder_hidden=8,
+    )  # fmt: skip
+    settings = {"voxel": 0.05, "n_inputs": 4000, "n_crop_inputs": 256, "n_points": 128, **data}
+    return ConvONetSceneConfig(model=model, data=SceneDataConfig(**settings))
+
+
+def test_scene_config_needs_a_local_grid() -> None:
+    with pytest.raises(RegistryError, match="unet3d_norm=none"):
+        ConvONetSceneConfig(model=ConvONetModelConfig(features="grid"))
+
+
+def test_crops_hold_only_their_own_cells(synthetic_dataset: Path) -> None:
+    cfg = _config()
+    crops = RoomCropDataset(ds.Dataset(synthetic_dataset), "train", cfg, seed=3)
+    r, v = cfg.model.grid_resolution, cfg.data.voxel
+    for key in [(0, 0), (1, 0), (0, 1), (5, 2)]:
+        item = crops[key]
+        assert item["inputs"].shape == (256, 3) and item["points"].shape == (128, 3)
+        for name in ("inputs", "points"):
+            cells = np.floor(item[name] / v).astype(int) - item["start"]
+            assert ((cells >= 0) & (cells < r)).all(), name
+        assert item["empty"] == 0
+        again = crops[key]
+        np.testing.assert_array_equal(item["inputs"], again["inputs"])  # a function of the key
+    assert not np.array_equal(crops[(0, 0)]["start"], crops[(1, 0)]["start"])
+
+
+def test_training_crops_and_sliding_windows_compute_the_same_field(synthetic_dataset: Path) -> None:
+    """The batched crop path the trainer runs equals the lattice path reconstruction runs, on the
+    crop's own window (float64)."""
+    torch.manual_seed(0)
+    cfg = _config()
+    model = ConvONetScene(cfg).double().eval()
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    crops = RoomCropDataset(ds.Dataset(synthetic_dataset), "train", cfg, seed=1)
+    items = [crops[(0, i)] for i in range(2)]
+    batch = {
+        k: torch.as_tensor(np.stack([it[k] for it in items])) for k in ("inputs", "points", "start")
+    }
+    batch["inputs"], batch["points"] = batch["inputs"].double(), batch["points"].double()
+    with torch.no_grad():
+        logits = model.crop_logits(batch)
+        for b, it in enumerate(items):
+            r = cfg.model.grid_resolution
+            frame = VolumeFrame(
+                (0.0, 0.0, 0.0), cfg.data.voxel, (r, r, r), tuple(int(x) for x in it["start"])
+            )
+            vol = encode_volume(model, batch["inputs"][b], frame)
+            torch.testing.assert_close(
+                decode_volume(model, vol, frame, batch["points"][b]),
+                logits[b],
+                atol=1e-9,
+                rtol=1e-9,
+            )
+
+
+def test_empty_crops_weigh_nothing() -> None:
+    torch.manual_seed(0)
+    model = ConvONetScene(_config())
+    batch = {
+        "inputs": torch.rand(2, 64, 3) * 0.4,
+        "points": torch.rand(2, 32, 3) * 0.4,
+        "occ": torch.ones(2, 32),
+        "start": torch.zeros(2, 3, dtype=torch.long),
+        "empty": torch.tensor([0, 1]),
+    }
+    loss, stats = model.loss(batch)
+    alone, _ = model.loss({k: v[:1] for k, v in batch.items()})
+    torch.testing.assert_close(loss, alone)
+    assert stats["empty_crops"] == 1.0
+
+
+TINY = [
+    "--model.grid-resolution", "8", "--model.c-dim", "8", "--model.encoder-hidden", "8",
+    "--model.unet3d-levels", "2", "--model.unet3d-filters", "8", "--model.decoder-hidden", "8",
+    "--data.voxel", "0.05", "--data.n-inputs", "3000", "--data.n-crop-inputs", "256",
+    "--data.n-points", "256", "--data.window-keep", "8", "--batch-size", "2", "--lr", "1e-3",
+    "--extraction.resolution0", "16", "--extraction.upsampling-steps", "1",
+]  # fmt: skip
+
+
+def test_rooms_train_reconstruct_and_evaluate_through_the_cli(
+    synthetic_dataset: Path, tmp_path: Path
+) -> None:
+    """The synthetic shapes stand in for rooms: each is larger than the 0.4 m crop (scale 0.8 to
+    1.4 m), so reconstruction stitches several windows."""
+    run = tmp_path / "run"
+    argv = ["train", "convonet-scene", "--dataset", str(synthetic_dataset), "--out", str(run)]
+    argv += ["--iterations", "3", "--validate-every", "3", "--checkpoint-every", "3"]
+    assert main([*argv, "--val-points", "500", "--no-progress-bar", *TINY]) == 0
+    bundles = tmp_path / "bundles"
+    ckpt = str(run / "model_best.pt")
+    assert (
+        main(["reconstruct", "--checkpoint", ckpt, "--split", "test", "--out", str(bundles)]) == 0
+    )
+    for iid in ds.Dataset(synthetic_dataset).split("test"):
+        doc = json.loads((bundles / iid / "bundle.json").read_text())
+        assert doc["method"] == "convonet-scene" and doc["reconstruction"]["windows"] > 1
+    assert (
+        main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(tmp_path / "ev")]) == 0
+    )
