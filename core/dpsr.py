@@ -176,3 +176,52 @@ def dpsr_reference(
         vals.append(s)
     chi = chi - np.mean(vals)
     return 0.5 * chi / abs(chi[0, 0, 0])
+
+
+def field_gradient(chi: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """The gradient of chi (r, r, r) at points (V, 3) in [0, 1): central differences on the
+    periodic grid (per unit of the cube), trilinearly interpolated. (V, 3)."""
+    res = chi.shape[0]
+    grads = [(torch.roll(chi, -1, a) - torch.roll(chi, 1, a)) * (res / 2.0) for a in range(3)]
+    return torch.stack([interpolate(g[None], points[None])[0] for g in grads], -1)
+
+
+def _zero_level(chi: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """scikit-image marching cubes of chi (r, r, r) at 0 on the periodic grid: vertices (V, 3)
+    in the unit cube, faces (F, 3) oriented outward (towards positive chi)."""
+    from skimage import measure
+
+    res = chi.shape[0]
+    # Wrap one layer so the grid's last cell closes against its first (periodic).
+    grid = np.pad(chi.detach().cpu().double().numpy(), ((0, 1), (0, 1), (0, 1)), mode="wrap")
+    verts, faces, _, _ = measure.marching_cubes(grid, level=0.0, allow_degenerate=False)
+    # scikit-image's default winding ("descent") already faces towards increasing chi: outward.
+    return verts / res, np.ascontiguousarray(faces)
+
+
+class _MarchingCubesBackward(torch.autograd.Function):
+    """Identity on the vertices in forward; SAP's rule from vertex gradients to chi in backward."""
+
+    @staticmethod
+    def forward(ctx, chi: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(chi, verts)
+        return verts.clone()
+
+    @staticmethod
+    def backward(ctx, grad_v: torch.Tensor):  # type: ignore[override]
+        chi, v = ctx.saved_tensors
+        n = field_gradient(chi.detach(), v)
+        n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp(min=1e-12)
+        dchi = -(grad_v * n).sum(-1)  # (V,): dv/dchi = -n
+        grid = splat((v % 1.0)[None], dchi[None, :, None], chi.shape[0])[0, 0]
+        return grid, None
+
+
+def marching_cubes(chi: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
+    """The zero level of chi (r, r, r): vertices (V, 3) in the unit cube, differentiable in chi
+    by SAP's rule (a vertex moves against the outward normal n when chi grows under it,
+    ``dv/dchi = -n``, the gradient splatted to the vertex's 8 grid nodes with trilinear
+    weights), and faces (F, 3) int64, outward."""
+    verts, faces = _zero_level(chi)
+    v = torch.as_tensor(verts, dtype=chi.dtype, device=chi.device)
+    return _MarchingCubesBackward.apply(chi, v), faces

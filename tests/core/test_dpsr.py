@@ -79,3 +79,47 @@ def test_gradcheck_in_points_and_normals() -> None:
         return (dpsr(pp, nn, 6, sigma=1.0) * w).sum()
 
     assert torch.autograd.gradcheck(f, (pts, nrm), eps=1e-6, atol=1e-5)
+
+
+def _sdf_sphere(res: int, radius: float) -> torch.Tensor:
+    x = torch.arange(res, dtype=torch.float64) / res
+    gx, gy, gz = torch.meshgrid(x, x, x, indexing="ij")
+    return torch.sqrt((gx - 0.5) ** 2 + (gy - 0.5) ** 2 + (gz - 0.5) ** 2) - radius
+
+
+def _mean_radius(chi: torch.Tensor) -> torch.Tensor:
+    from core.dpsr import marching_cubes
+
+    v, _ = marching_cubes(chi)
+    return torch.linalg.vector_norm(v - 0.5, dim=-1).mean()
+
+
+def test_marching_cubes_mesh_is_closed_and_outward() -> None:
+    import trimesh
+
+    from core.dpsr import marching_cubes
+
+    v, f = marching_cubes(_sdf_sphere(32, 0.3))
+    mesh = trimesh.Trimesh(v.numpy(), f, process=True)
+    assert mesh.is_watertight and mesh.volume > 0  # outward faces give a positive volume
+    assert mesh.volume == pytest.approx(4 / 3 * np.pi * 0.3**3, rel=0.02)
+
+
+@pytest.mark.parametrize("field", ["uniform", "tilt"])
+def test_marching_cubes_backward_matches_finite_differences(field: str) -> None:
+    """dL/d(eps) for chi + eps * g, L the mesh's mean vertex radius: SAP's backward pass summed
+    against g, and central finite differences of the real extraction. chi is a signed distance
+    in cube units, where dv/dchi = -n is the true derivative of a vertex along the normal."""
+    res = 48
+    chi = _sdf_sphere(res, 0.3).requires_grad_()
+    x = torch.arange(res, dtype=torch.float64) / res
+    gx, _, _ = torch.meshgrid(x, x, x, indexing="ij")
+    g = torch.ones_like(gx) if field == "uniform" else (gx - 0.5)
+    (grad,) = torch.autograd.grad(_mean_radius(chi), chi)
+    analytic = float((grad * g).sum())
+    eps = 1e-3
+    with torch.no_grad():
+        fd = float((_mean_radius(chi + eps * g) - _mean_radius(chi - eps * g)) / (2 * eps))
+    if field == "uniform":
+        assert analytic == pytest.approx(-1.0, rel=0.02)  # the sphere shrinks by eps
+    assert analytic == pytest.approx(fd, rel=0.05, abs=0.01)
