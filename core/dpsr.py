@@ -65,7 +65,7 @@ def _corners(points: torch.Tensor, res: int):
 def splat(points: torch.Tensor, values: torch.Tensor, res: int) -> torch.Tensor:
     """Trilinear, periodic splatting: points (B, N, 3) in [0, 1), values (B, N, C) ->
     grid (B, C, r, r, r); each value is shared among its 8 surrounding nodes by its weights."""
-    b, n, c = values.shape
+    b, _, c = values.shape
     idx, w = _corners(points, res)  # (B, N, 8)
     contrib = values[:, :, None, :] * w[..., None]  # (B, N, 8, C)
     grid = values.new_zeros(b, res**3, c)
