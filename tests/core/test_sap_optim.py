@@ -1,0 +1,54 @@
+"""SAP, optimisation-based: the fit converges from a sphere to the input, and its meshes are
+closed volumes whatever the input (noisy, partial, a different shape each run)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from core.sap_optim import SAPOptimConfig, chamfer, reconstruct_cloud
+
+
+def test_chunked_chamfer_equals_the_dense_one() -> None:
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(300, 3, generator=g), torch.rand(200, 3, generator=g)
+    d = torch.cdist(a, b)
+    dense = 0.5 * (d.min(1).values.mean() + d.min(0).values.mean())
+    torch.testing.assert_close(chamfer(a, b, chunk=7), dense)
+
+
+def _box_cloud(n: int, noise: float, seed: int) -> np.ndarray:
+    box = trimesh.creation.box(extents=(0.8, 0.5, 0.3))
+    pts = trimesh.sample.sample_surface(box, n, seed=seed)[0]
+    return pts + np.random.default_rng(seed).normal(0, noise, pts.shape)
+
+
+def test_fits_a_noisy_box_from_a_sphere() -> None:
+    torch.manual_seed(0)
+    cloud = _box_cloud(4000, 0.005, 0)
+    cfg = SAPOptimConfig(grids=(32,), steps=(80,), n_source=1500, n_mesh_samples=1500)
+    losses: list[float] = []
+    result = reconstruct_cloud(cloud, cfg, progress=lambda s, t, loss: losses.append(loss))
+    assert len(losses) == 80 and losses[-1] < 0.4 * losses[0]
+    assert result.stats["watertight"] and result.stats["is_volume"]
+    assert result.stats["chamfer_final"] < 0.03  # canonical units; the box is 0.8 long
+    lo, hi = result.mesh.bounds
+    np.testing.assert_allclose(hi - lo, [0.8, 0.5, 0.3], atol=0.1)
+
+
+@pytest.mark.parametrize("case", ["partial", "noisy", "sphere"])
+def test_meshes_are_always_closed_volumes(case: str) -> None:
+    rng = np.random.default_rng(1)
+    if case == "partial":  # the box without its top half
+        cloud = _box_cloud(3000, 0.0, 1)
+        cloud = cloud[cloud[:, 2] < 0.05]
+    elif case == "noisy":
+        cloud = _box_cloud(3000, 0.03, 2)
+    else:
+        d = rng.normal(size=(3000, 3))
+        cloud = 0.3 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    cfg = SAPOptimConfig(grids=(24,), steps=(25,), n_source=800, n_mesh_samples=800, seed=3)
+    result = reconstruct_cloud(cloud, cfg)
+    assert result.mesh.is_watertight and result.mesh.is_volume, case
