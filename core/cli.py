@@ -262,6 +262,8 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
 
         for name in methods:
             spec = get_method(name)
+            if not spec.needs_training:
+                continue
             mp = msub.add_parser(
                 name,
                 help=(spec.__doc__ or name).strip().splitlines()[0],
@@ -390,7 +392,7 @@ def cmd_models(args: argparse.Namespace) -> int:
 
 
 def _checkpoint_args(p: argparse.ArgumentParser) -> None:
-    which = p.add_mutually_exclusive_group(required=True)
+    which = p.add_mutually_exclusive_group()
     which.add_argument("--checkpoint", help="checkpoint.pt or model_best.pt")
     which.add_argument(
         "--model",
@@ -401,7 +403,11 @@ def _checkpoint_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--dataset", help="dataset directory (default: the checkpoint's training dataset)"
     )
-    p.add_argument("--method", help="fail unless the checkpoint is of this method")
+    p.add_argument(
+        "--method",
+        help="fail unless the checkpoint is of this method; alone (no --checkpoint or --model), "
+        "run a method that needs no training (sap)",
+    )
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
     p.add_argument("--threads", type=_number(int, ge=1), help="torch CPU threads")
     p.add_argument(
@@ -539,7 +545,16 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
         if args.dataset is None:
             raise CLIError(f"{args.command} --model {args.model}: --dataset is required")
         args.checkpoint = str(model_path(args.model))
-    trained = load_trained(args.checkpoint, args.device, method=args.method)
+    if args.checkpoint is None:
+        from core.trainer import untrained
+
+        if args.method is None:
+            raise CLIError(f"{args.command}: give --checkpoint, --model or --method")
+        if args.dataset is None:
+            raise CLIError(f"{args.command} --method {args.method}: --dataset is required")
+        trained = untrained(args.method, args.device)
+    else:
+        trained = load_trained(args.checkpoint, args.device, method=args.method)
     dataset = _open_dataset(
         args.dataset, trained.checkpoint.get("dataset", {}).get("root"), args.command
     )
@@ -681,10 +696,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             from core.registry import available_methods
 
             methods = available_methods()
-            if len(argv) > 1 and not argv[1].startswith("-") and argv[1] not in methods:
+            if len(argv) > 1 and not argv[1].startswith("-"):
                 from core.registry import get_method
 
-                get_method(argv[1])  # names a module that failed to import, with its error
+                # An unknown name or a module that failed to import: the error names it.
+                spec = get_method(argv[1])
+                if not spec.needs_training:
+                    raise CLIError(
+                        f"{argv[1]} needs no training: python -m core reconstruct --method "
+                        f"{argv[1]} --dataset DS ..."
+                    )
         args = build_parser(methods).parse_args(argv)
         return COMMANDS[args.command](args)
     except SystemExit as e:  # argparse: --help (0) or a usage error (2), already printed

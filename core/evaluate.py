@@ -173,7 +173,7 @@ def bundle_for(
         seed=train_cfg.get("seed"),
         extras=rec.extras,
         source={
-            "checkpoint": str(Path(trained.path).resolve()),
+            "checkpoint": None if trained.path is None else str(Path(trained.path).resolve()),
             "checkpoint_iteration": int(trained.checkpoint["iteration"]),
         },
         views=rec.views,
@@ -472,7 +472,11 @@ def evaluate_instances(
             "kind": EVAL_KIND,
             "method": spec.name,
             "produces": list(spec.produces),
-            "checkpoint": str(Path(checkpoint or trained.path).resolve()),
+            "checkpoint": (
+                None
+                if (checkpoint or trained.path) is None
+                else str(Path(checkpoint or trained.path).resolve())
+            ),
             "checkpoint_iteration": int(trained.checkpoint["iteration"]),
             "dataset": str(dataset.root.resolve()),
             "split": split,

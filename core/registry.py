@@ -115,6 +115,10 @@ class MethodSpec:
     train_inputs: ClassVar[tuple[str, ...]] = ()
     reconstruct_inputs: ClassVar[tuple[str, ...]] = ()
     produces: ClassVar[tuple[str, ...]] = ("mesh",)
+    #: False for a method that reconstructs without a trained model (SAP's optimisation):
+    #: ``reconstruct``/``eval --method NAME`` then run it with no checkpoint, and
+    #: ``reconstruct`` receives ``model=None``.
+    needs_training: ClassVar[bool] = True
 
     def build_model(self, config: Any) -> nn.Module:
         raise NotImplementedError

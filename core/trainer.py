@@ -693,11 +693,25 @@ class TrainedModel:
     """A model restored from a checkpoint, in eval mode on ``device``."""
 
     spec: MethodSpec
-    model: torch.nn.Module
+    model: torch.nn.Module | None  # None for a method that needs no training
     config: Any
     checkpoint: dict[str, Any]
-    path: Path
+    path: Path | None  # None for a method that needs no training
     device: torch.device
+
+
+def untrained(method: str, device: str = "auto") -> TrainedModel:
+    """A method that needs no training (``MethodSpec.needs_training`` False) ready to
+    reconstruct: no model, its default config, an empty checkpoint record."""
+    from core.registry import RegistryError
+
+    spec = get_method(method)
+    if spec.needs_training:
+        raise RegistryError(
+            f"method {method!r} needs a trained model: give --checkpoint or --model"
+        )
+    doc: dict[str, Any] = {"iteration": 0, "train_config": {}, "method": spec.name}
+    return TrainedModel(spec, None, spec.config_cls(), doc, None, resolve_device(device))  # type: ignore[arg-type]
 
 
 def load_trained(

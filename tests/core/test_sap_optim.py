@@ -52,3 +52,52 @@ def test_meshes_are_always_closed_volumes(case: str) -> None:
     cfg = SAPOptimConfig(grids=(24,), steps=(25,), n_source=800, n_mesh_samples=800, seed=3)
     result = reconstruct_cloud(cloud, cfg)
     assert result.mesh.is_watertight and result.mesh.is_volume, case
+
+
+SMALL = ["-o", "grids=24", "-o", "steps=20", "-o", "n_source=600", "-o", "n_mesh_samples=600"]
+
+
+def test_reconstruct_and_eval_with_method_sap_through_the_cli(
+    synthetic_dataset, tmp_path, capsys
+) -> None:
+    """SAP needs no checkpoint: ``reconstruct --method sap`` writes watertight bundles and
+    ``eval --method sap`` scores them; ``train sap`` says there is nothing to train."""
+    import json
+
+    from core.cli import main
+    from datagen import dataset as ds
+    from datagen.bundle import read_bundle
+
+    out = tmp_path / "bundles"
+    argv = ["--method", "sap", "--dataset", str(synthetic_dataset), "--split", "test", *SMALL]
+    assert main(["reconstruct", *argv, "--out", str(out)]) == 0
+    for iid in ds.Dataset(synthetic_dataset).split("test"):
+        b = read_bundle(out / iid)
+        assert b.method == "sap" and b.source["checkpoint"] is None
+        doc = json.loads((out / iid / "bundle.json").read_text())
+        assert doc["reconstruction"]["watertight"] and doc["reconstruction"]["is_volume"]
+    assert main(["eval", *argv, "--out", str(tmp_path / "ev")]) == 0
+    metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert metrics["method"] == "sap" and metrics["n_empty"] == 0
+    capsys.readouterr()
+    assert main(["train", "sap", "--dataset", str(synthetic_dataset)]) == 1
+    assert "needs no training" in capsys.readouterr().err
+    assert (
+        main(
+            [
+                "reconstruct",
+                "--method",
+                "onet",
+                "--dataset",
+                str(synthetic_dataset),
+                "--split",
+                "test",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 1
+    )
+    assert "needs a trained model" in capsys.readouterr().err
+    assert main(["reconstruct", *argv[:6], "-o", "grids=24,48", "--out", str(tmp_path / "y")]) == 1
+    assert "differ in length" in capsys.readouterr().err
