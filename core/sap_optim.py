@@ -59,11 +59,24 @@ class SAPOptimConfig:
 
 def chamfer(a: torch.Tensor, b: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
     """Symmetric Chamfer distance (mean Euclidean nearest-neighbour distance each way, averaged)
-    between (N, 3) and (M, 3), computed in blocks of ``chunk`` rows (plain PyTorch, no kd-tree)."""
+    between (N, 3) and (M, 3), differentiable in both. Neighbours come from scipy's kd-tree on
+    the CPU and from blocks of ``chunk`` rows of ``torch.cdist`` on CUDA."""
 
     def one_way(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        parts = [torch.cdist(x[i : i + chunk], y).min(1).values for i in range(0, len(x), chunk)]
-        return torch.cat(parts).mean()
+        # Nearest neighbours without autograd, then the distances to them with it: the same
+        # values and gradient as min over the distance matrix, without differentiating N x M
+        # distances (the backward pass of cdist dominated a SAP step).
+        with torch.no_grad():
+            if x.is_cuda:  # blocks of the distance matrix on the GPU
+                nearest = torch.cat(
+                    [torch.cdist(x[i : i + chunk], y).argmin(1) for i in range(0, len(x), chunk)]
+                )
+            else:  # a kd-tree on the CPU: milliseconds where the distance matrix takes a second
+                from scipy.spatial import cKDTree
+
+                _, idx = cKDTree(y.double().numpy()).query(x.double().numpy())
+                nearest = torch.as_tensor(idx, dtype=torch.long)
+        return torch.linalg.vector_norm(x - y[nearest], dim=-1).mean()
 
     return 0.5 * (one_way(a, b) + one_way(b, a))
 

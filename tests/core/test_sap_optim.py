@@ -11,12 +11,17 @@ import trimesh
 from core.sap_optim import SAPOptimConfig, chamfer, reconstruct_cloud
 
 
-def test_chunked_chamfer_equals_the_dense_one() -> None:
+def test_chamfer_equals_the_dense_one_with_its_gradient() -> None:
     g = torch.Generator().manual_seed(0)
     a, b = torch.rand(300, 3, generator=g), torch.rand(200, 3, generator=g)
+    a.requires_grad_()
     d = torch.cdist(a, b)
     dense = 0.5 * (d.min(1).values.mean() + d.min(0).values.mean())
-    torch.testing.assert_close(chamfer(a, b, chunk=7), dense)
+    fast = chamfer(a, b, chunk=7)
+    torch.testing.assert_close(fast, dense)
+    (g_dense,) = torch.autograd.grad(dense, a)
+    (g_fast,) = torch.autograd.grad(fast, a)
+    torch.testing.assert_close(g_fast, g_dense)
 
 
 def _box_cloud(n: int, noise: float, seed: int) -> np.ndarray:
