@@ -451,11 +451,20 @@ def core_reconstruct_command(
     With one ``--instance``, core writes the bundle into ``--out`` itself. ``--progress-lines``
     makes core print the protocol's NS_PROGRESS lines. ``method`` is passed only when given (the
     checkpoint records it; core then checks they agree), ``device`` likewise. ``model`` names a
-    shipped model (``--model NAME``) and replaces ``checkpoint``.
+    shipped model (``--model NAME``) and replaces ``checkpoint``; with neither, ``method`` must
+    be one that needs no training (``--method sap``).
     """
-    if (model is None) == (checkpoint is None):
+    if model is not None and checkpoint is not None:
         raise ValueError("give exactly one of checkpoint and model")
-    which = ["--model", model] if model is not None else ["--checkpoint", str(checkpoint)]
+    if model is None and checkpoint is None and not method:
+        raise ValueError("give a checkpoint, a model, or a method that needs no training")
+    which = (
+        ["--model", model]
+        if model is not None
+        else ["--checkpoint", str(checkpoint)]
+        if checkpoint is not None
+        else []
+    )
     cmd = [
         python, "-m", "core", "reconstruct",
         *which,

@@ -340,7 +340,8 @@ class NS_OT_reconstruct(bpy.types.Operator):
                 )
             model = self.model.strip() or None
             ckpt: Path | None = None
-            if model is None:  # a shipped model's name is checked by core (its error is reported)
+            untrained = model is None and self.method in props.TRAINING_FREE
+            if model is None and not untrained:  # core checks a shipped model's name itself
                 ckpt = Path(_abspath(self.checkpoint))
                 if not self.checkpoint or not ckpt.is_file():
                     raise InputError(ckpt, "checkpoint file is missing (or name a shipped model)")
@@ -389,6 +390,7 @@ class NS_OT_reconstruct(bpy.types.Operator):
                     out=out,
                     method=None if self.method == "AUTO" else self.method,
                     device=self.device or None,
+                    extra=[a for kv in self.options.split() for a in ("-o", kv)],
                 )
                 env = jobs.child_env(preferences.child_pythonpath(prefs, for_core=True))
                 log = jobs.log_path_for(preferences.log_dir(prefs), "reconstruct")

@@ -122,6 +122,13 @@ class NS_PT_reconstruct(_Sub, bpy.types.Panel):
         props.copy_into(op, s, "rc_", props.reconstruct_props())
         props.copy_into(op, s, "imp_", props.import_option_props())
         op.mode = "ASYNC"
+        # Poisson surfacing of the selected objects, which Blender lacks: SAP needs no checkpoint.
+        sap = col.operator("ns.reconstruct", text="Surface with SAP", icon="MOD_REMESH")
+        props.copy_into(sap, s, "rc_", props.reconstruct_props())
+        props.copy_into(sap, s, "imp_", props.import_option_props())
+        sap.method, sap.source, sap.model, sap.checkpoint = "sap", "SELECTION", "", ""
+        sap.selection_views = 0
+        sap.mode = "ASYNC"
         _draw_job(layout, context, "reconstruct")
 
 

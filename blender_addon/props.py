@@ -18,9 +18,11 @@ METHODS = (
     ("AUTO", "From checkpoint", "Let core read the method from the checkpoint (no --method flag)"),
     ("onet", "ONet", "Occupancy Networks"),
     ("convonet", "ConvONet", "Convolutional Occupancy Networks"),
-    ("sap", "SAP", "Shape As Points"),
+    ("sap", "SAP", "Shape As Points: Poisson surfacing by optimisation, no checkpoint needed"),
     ("srn", "SRN", "Scene Representation Networks"),
 )
+#: Methods that reconstruct without a trained model (core's MethodSpec.needs_training False).
+TRAINING_FREE = ("sap",)
 MODES = (
     (
         "AUTO",
@@ -196,6 +198,14 @@ def reconstruct_props() -> dict[str, Any]:
             name="Bundle folder",
             description="Empty: a new temporary folder",
             subtype="DIR_PATH",
+            default="",
+        ),
+        "options": bpy.props.StringProperty(
+            name="Options",
+            description=(
+                "Space-separated KEY=VALUE settings passed to core as -o (e.g. grids=32,64 "
+                "steps=100,50 for SAP, threshold=0.3)"
+            ),
             default="",
         ),
         "device": bpy.props.StringProperty(

@@ -495,3 +495,38 @@ def test_reconstruct_reports_an_unknown_shipped_model(
         bpy.ops.ns.reconstruct(model="nope", out=str(tmp_path / "b"), **args)
     assert helpers.scene_fingerprint() == before
     assert not (tmp_path / "b").exists()
+
+
+def test_surface_the_selection_with_sap(addon, real_core, scratch: Path, tmp_path: Path) -> None:
+    """Issue 11: "Surface with SAP" (Reconstruct with method SAP, no checkpoint) runs the real
+    core's optimisation on the selected box and imports a closed mesh where the box is; small
+    grids through the Options field."""
+    import bmesh
+
+    _cube_scene()
+    out = tmp_path / "bundle"
+    r = bpy.ops.ns.reconstruct(
+        method="sap", source="SELECTION", out=str(out), device="cpu", mode="WAIT", timeout=240,
+        options="grids=24 steps=30 n_source=800 n_mesh_samples=800",
+    )  # fmt: skip
+    assert r == {"FINISHED"}, r
+    b = read_bundle(out)
+    assert b.method == "sap" and b.source["checkpoint"] is None
+    (coll,) = [
+        c for c in bpy.context.scene.collection.children if c.name.startswith("sap selection")
+    ]
+    (obj,) = [o for o in coll.all_objects if o.type == "MESH"]
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    assert len(bm.faces) > 0 and all(len(e.link_faces) == 2 for e in bm.edges)  # closed
+    bm.free()
+    co = np.array([tuple(obj.matrix_world @ p.co) for p in obj.data.vertices])
+    centre = np.array([0.3, -0.2, 0.5])
+    assert np.all(np.abs(co - centre) <= np.array([1.2, 0.7, 0.7]))  # around the 2 x 1 x 1 box
+    assert list(scratch.iterdir()) == []
+
+
+def test_sap_needs_no_checkpoint_but_other_methods_do(addon, real_core, tmp_path: Path) -> None:
+    args = {k: v for k, v in real_core["args"].items() if k != "checkpoint"}
+    with pytest.raises(RuntimeError, match="checkpoint file is missing"):
+        bpy.ops.ns.reconstruct(method="onet", out=str(tmp_path / "b"), **args)
