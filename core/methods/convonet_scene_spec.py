@@ -34,6 +34,7 @@ from core.methods.convonet import (
     ConvONetConfig,
     ConvONetExtractionConfig,
     ConvONetModelConfig,
+    scatter_mean,
 )
 from core.methods.convonet_scene import VolumeFrame, decode_volume, sliding_window_features
 from core.methods.occupancy_spec import OccupancyOptions, OccupancySpec, check_input_cloud
@@ -99,8 +100,6 @@ class ConvONetScene(ConvONet):
         cells = torch.floor(u).long().clamp(0, r - 1)  # the dataset keeps inputs inside the crop
         index = cells[..., 0] + r * (cells[..., 1] + r * cells[..., 2])
         feats, _ = self.encoder.point_features(u - torch.floor(u), {"grid": index}, r**3)
-        from core.methods.convonet import scatter_mean
-
         vol = scatter_mean(feats.transpose(1, 2), index, r**3)
         vol = self.encoder.unets["grid"](vol.reshape(vol.shape[0], vol.shape[1], r, r, r))
         uq = batch["points"] / voxel - start
