@@ -199,8 +199,11 @@ def test_eval_writes_markdown_and_json(
         "| instance | IoU | Chamfer-L1 | Accuracy | Completeness | NC | F@0.5% | F@1% | F@2% |"
         in md
     )
-    # header, instances, mean, penalised mean (the rule line starts "|---")
-    assert md.count("\n| ") == len(ids) + 3
+    # header, instances, mean, penalised mean (the rule lines start "|---"); then the per-class
+    # table: its header and one row per class
+    classes = sorted({iid.split("/")[0] for iid in ids})
+    assert md.count("\n| ") == len(ids) + 3 + (1 + len(classes) if len(classes) > 1 else 0)
+    assert sorted(doc["per_class"]) == classes
     assert f"{doc['mean_penalised']['iou']:.4f}" in md.split("penalised mean")[1]
     for iid in ids:
         read_bundle(tmp_path / "eval" / "bundles" / iid)
@@ -234,7 +237,7 @@ def test_eval_summary_keeps_empty_meshes_apart() -> None:
     assert "(3 instances, 1 empty)" in md and "| penalised mean (all 3) | 0.4667 |" in md
     # Per class: class a's mean over its two, class b with no non-empty mesh has no values.
     assert s["per_class"]["a"]["iou"] == pytest.approx(0.7) and s["per_class"]["a"]["n_empty"] == 0
-    assert s["per_class"]["b"]["n_empty"] == 1 and s["per_class"]["b"]["iou"] is None
+    assert s["per_class"]["b"]["n_empty"] == 1 and s["per_class"]["b"].get("iou") is None
     assert "| a (2 non-empty) | 0.7000 | 0.0650 |" in md and "| b (0 non-empty) | n/a |" in md
 
 

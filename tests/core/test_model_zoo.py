@@ -19,6 +19,7 @@ from core.model_zoo import (
     read_card,
     training_data_sha256,
 )
+from core.registry import config_from_dict, config_to_dict, get_method
 from datagen import dataset as ds
 
 SHIPPED = "convonet-objects"
@@ -77,7 +78,11 @@ def test_the_cards_command_retrains_the_same_configuration(
     assert main(argv) == 0
     doc = torch.load(tmp_path / "run" / "model_best.pt", weights_only=True, map_location="cpu")
     assert doc["method"] == card["method"]
-    assert doc["method_config"] == card["method_config"]
+    # Compared in their canonical form: a field added after the model was trained (with a
+    # default that reproduces the old behaviour) is filled in the way loading fills it.
+    cls = get_method(card["method"]).config_cls
+    canonical = config_to_dict(config_from_dict(cls, card["method_config"]))
+    assert doc["method_config"] == canonical
     mine = {k: v for k, v in doc["train_config"].items() if k not in RUN_SETTINGS}
     shipped = {k: v for k, v in card["train_config"].items() if k not in RUN_SETTINGS}
     assert mine == shipped
