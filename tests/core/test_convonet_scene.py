@@ -74,9 +74,7 @@ def test_sliding_windows_equal_the_whole_scene_on_every_query() -> None:
     model = model.double()
     points = torch.cat([floor, wall, blob]).double()
     f = 2 ** (model.config.model.unet3d_levels - 1)
-    frame = VolumeFrame.covering(
-        points.min(0).values.numpy(), points.max(0).values.numpy(), 0.1, f
-    )
+    frame = VolumeFrame.covering(points.min(0).values.numpy(), points.max(0).values.numpy(), 0.1, f)
     assert all(n % f == 0 for n in frame.shape)
     with torch.no_grad():
         whole = encode_volume(model, points, frame)
