@@ -11,6 +11,9 @@ Shape names: B batch, T points (per shape), F / C feature channels, c_dim condit
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 from torch import nn
 
@@ -131,3 +134,14 @@ class CResnetBlockConv1d(nn.Module):
         dx = self.fc_1(self.actvn(self.bn_1(net, c)))
         x_s = x if self.shortcut is None else self.shortcut(x)
         return x_s + dx
+
+
+@contextmanager
+def eval_mode(module: nn.Module) -> Iterator[None]:
+    """Module in eval mode inside the block; the mode it had is restored on exit."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)

@@ -25,8 +25,7 @@ Shapes: B shapes, T input points, N query points, C = c_dim, R = resolution.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from core.nn import ResnetBlockFC
+from core.nn import ResnetBlockFC, eval_mode
 from core.registry import RegistryError, bounded, check_config
 
 #: Plane name -> the two coordinate axes it keeps (canonical frame, +Z up).
@@ -502,27 +501,17 @@ class ConvONet(nn.Module):
             x = x[None]
         if x.shape[0] != 1:
             raise ValueError(f"expected one shape (1, T, 3), got {tuple(x.shape)}")
-        with _eval_mode(self), torch.no_grad():
+        with eval_mode(self), torch.no_grad():
             features = self.encode(x)
         chunk = self.config.extraction.eval_batch
 
         def occupancy(points: np.ndarray) -> np.ndarray:
             pts = torch.as_tensor(np.asarray(points, dtype=np.float32), device=device)
             out = np.empty(pts.shape[0], dtype=np.float32)
-            with _eval_mode(self), torch.no_grad():
+            with eval_mode(self), torch.no_grad():
                 for s in range(0, pts.shape[0], chunk):
                     logits = self.decode(pts[None, s : s + chunk], features)
                     out[s : s + chunk] = torch.sigmoid(logits)[0].cpu().numpy()
             return out
 
         return occupancy
-
-
-@contextmanager
-def _eval_mode(module: nn.Module) -> Iterator[None]:
-    was_training = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was_training)

@@ -14,8 +14,7 @@ longest side 1), so inputs and query points lie in about [-0.55, 0.55]^3. Units:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from core.nn import CBatchNorm1d, CResnetBlockConv1d, ResnetBlockFC
+from core.nn import CBatchNorm1d, CResnetBlockConv1d, ResnetBlockFC, eval_mode
 from core.registry import bounded, check_config
 
 
@@ -204,28 +203,17 @@ class ONet(nn.Module):
             inputs_t = inputs_t.unsqueeze(0)
         if inputs_t.shape[0] != 1:
             raise ValueError(f"expected one shape (1, T, 3), got {tuple(inputs_t.shape)}")
-        with _eval_mode(self), torch.no_grad():
+        with eval_mode(self), torch.no_grad():
             c = self.encode(inputs_t)
         chunk = self.config.extraction.eval_batch
 
         def occupancy(points: np.ndarray) -> np.ndarray:
             pts = torch.as_tensor(np.asarray(points, dtype=np.float32), device=device)
             out = np.empty(pts.shape[0], dtype=np.float32)
-            with _eval_mode(self), torch.no_grad():
+            with eval_mode(self), torch.no_grad():
                 for start in range(0, pts.shape[0], chunk):
                     logits = self.decode(pts[None, start : start + chunk], c)
                     out[start : start + chunk] = torch.sigmoid(logits)[0].cpu().numpy()
             return out
 
         return occupancy
-
-
-@contextmanager
-def _eval_mode(module: nn.Module) -> Iterator[None]:
-    """Module in eval mode inside the block; the mode it had is restored on exit."""
-    was_training = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was_training)
