@@ -237,19 +237,41 @@ class NS_OT_render_dataset(bpy.types.Operator):
 
 
 def _import_after(
-    path: Path, options: importers.ImportOptions, kind: str, keep_images_from: Path | None = None
+    path: Path,
+    options: importers.ImportOptions,
+    kind: str,
+    keep_images_from: Path | None = None,
+    anchor: str | None = None,
 ) -> Callable[[jobs.Job], str]:
     """A completion callback that imports what the job wrote. ``keep_images_from``: a folder about
     to be deleted (the selection's temporary dataset): images loaded from it are packed into the
-    .blend file, so the imported cameras keep them."""
+    .blend file, so the imported cameras keep them. ``anchor``: the name of the object the result
+    was made from; the imported meshes take its transform (:func:`adopt_transform`)."""
 
     def on_done(job: jobs.Job) -> str:
         result = importers.IMPORTERS[kind](path, bpy.context, options)
         if keep_images_from is not None:
             _pack_images_under(keep_images_from)
+        source = bpy.data.objects.get(anchor) if anchor else None
+        if source is not None:
+            for obj in result.meshes:
+                adopt_transform(obj, source)
         return f"imported {len(result.cameras)} camera(s), {len(result.meshes)} mesh object(s) into '{result.collection.name}'"
 
     return on_done
+
+
+def adopt_transform(obj: Any, source: Any) -> None:
+    """Give ``obj`` the transform of ``source`` without moving it in the world: its mesh data goes
+    into ``source``'s local frame (``M^-1 @ obj.matrix_world``), its matrix becomes ``M``, and it is
+    named after ``source``, so a surface made from an object sits beside it and moves like it
+    (the same parent, location, rotation and scale). A singular ``M`` (a zero scale) is left."""
+    M = source.matrix_world.copy()
+    if abs(M.determinant()) < 1e-12:
+        return
+    obj.data.transform(M.inverted() @ obj.matrix_world)
+    obj.matrix_world = M
+    obj.name = f"{source.name} ({obj.name})"
 
 
 def _pack_images_under(folder: Path) -> None:
@@ -362,7 +384,12 @@ class NS_OT_reconstruct(bpy.types.Operator):
                 )
             first = None
             tmp_ds: Path | None = None
+            anchor: str | None = None
             if dataset is None:
+                active = context.active_object
+                chosen = list(context.selected_objects)
+                anchor_obj = active if active in chosen else (chosen[0] if chosen else None)
+                anchor = anchor_obj.name if anchor_obj is not None else None
                 settings = selection_dataset.SelectionRenderSettings(
                     views=self.selection_views, resolution=64, samples=8
                 )
@@ -409,7 +436,11 @@ class NS_OT_reconstruct(bpy.types.Operator):
                     )
                 on_done = (
                     _import_after(
-                        out, props.import_options_from(self), "BUNDLE", keep_images_from=tmp_ds
+                        out,
+                        props.import_options_from(self),
+                        "BUNDLE",
+                        keep_images_from=tmp_ds,
+                        anchor=anchor,
                     )
                     if self.import_result
                     else (lambda j: f"bundle written to {out}")

@@ -38,13 +38,11 @@ from typing import Any
 import bpy
 import numpy as np
 
-from .. import datagen
 from ..datagen import conventions as cv
 from ..datagen import dataset as ds
 from ..datagen.blender.camera import set_camera_K_c2w
-from ..datagen.manifest import ManifestStore
 from ..datagen.surface import face_areas, sample_surface
-from ..datagen.writers import InstanceWriter, new_instance
+from ..datagen.writers import InstanceWriter, add_to_manifest, new_instance, point_cloud_instance
 from .formats import InputError
 from .jobs import Progress
 
@@ -169,6 +167,58 @@ def selection_triangles(objects: list[Any], depsgraph: Any) -> tuple[np.ndarray,
     return np.vstack(all_v), np.vstack(all_f)
 
 
+#: Point-domain vector attributes taken as a vertex cloud's normals (PLY importers and
+#: geometry nodes name them so); Blender's own vertex normals are meaningless without faces.
+NORMAL_ATTRIBUTES = ("normal", "normals", "Normal", "N")
+
+
+def selection_vertices(objects: list[Any], depsgraph: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """World-frame vertices (N, 3) of the objects' evaluated meshes, and their normals (N, 3)
+    when every object has a normal attribute (:data:`NORMAL_ATTRIBUTES`), else None: the point
+    cloud of a selection without faces (a scan, an imported .ply of points)."""
+    all_v: list[np.ndarray] = []
+    all_n: list[np.ndarray | None] = []
+    for obj in objects:
+        ev = obj.evaluated_get(depsgraph)
+        try:
+            mesh = ev.to_mesh()
+        except RuntimeError:
+            continue
+        if mesh is None:
+            continue
+        try:
+            nv = len(mesh.vertices)
+            if nv == 0:
+                continue
+            v = np.empty(nv * 3, dtype=np.float64)
+            mesh.vertices.foreach_get("co", v)
+            M = np.array(ev.matrix_world)
+            all_v.append(v.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3])
+            attr = next(
+                (
+                    a
+                    for a in mesh.attributes
+                    if a.name in NORMAL_ATTRIBUTES
+                    and a.domain == "POINT"
+                    and a.data_type == "FLOAT_VECTOR"
+                ),
+                None,
+            )
+            if attr is None:
+                all_n.append(None)
+            else:
+                n = np.empty(nv * 3, dtype=np.float64)
+                attr.data.foreach_get("vector", n)
+                # Normals transform with the inverse transpose (non-uniform scale).
+                all_n.append(n.reshape(-1, 3) @ np.linalg.inv(M[:3, :3]))
+        finally:
+            ev.to_mesh_clear()
+    if not all_v:
+        return np.zeros((0, 3)), None
+    normals = None if any(n is None for n in all_n) else np.vstack(all_n)  # type: ignore[arg-type]
+    return np.vstack(all_v), normals
+
+
 def raycast_depth_normals(bvh: Any, view: ds.View) -> tuple[np.ndarray, np.ndarray]:
     """Planar depth and world normals at the pixel centres, 0 where the ray misses."""
     from mathutils import Vector
@@ -248,21 +298,17 @@ def validate_selection(context: Any) -> list[Any]:
 def _update_manifest(
     out: Path, instance_id: str, record: dict[str, Any], settings: dict[str, Any], seed: int
 ) -> None:
-    """Add the instance's record to ``out/manifest.json`` (created when absent), read-modify-write
-    under the dataset's manifest lock, as the renderer's runs do (``datagen.manifest``), so a
-    render run writing the same dataset at the same time loses neither's records."""
-    base = ds.new_manifest(
+    """Add the instance's record to ``out/manifest.json`` under the manifest lock
+    (:func:`datagen.writers.add_to_manifest`)."""
+    add_to_manifest(
+        out,
+        instance_id,
+        record,
         seed=seed,
         settings=settings,
-        classes=[],
-        generator_version=datagen.__version__,
+        source="blender selection (neural_scenes add-on)",
         blender_version=bpy.app.version_string,
-        extra={"source": "blender selection (neural_scenes add-on)"},
     )
-    store = ManifestStore(out, base)
-    store.classes.add(instance_id.split("/")[0])
-    with store.locked() as doc:  # re-reads an existing manifest under the lock
-        doc["instances"][instance_id] = record
 
 
 def render_selection_steps(
@@ -292,7 +338,18 @@ def render_selection_steps(
     depsgraph = context.evaluated_depsgraph_get()
     verts, faces = selection_triangles(objects, depsgraph)
     if len(faces) == 0:
-        raise InputError(out, "the selected objects have no faces to render")
+        points, normals = selection_vertices(objects, depsgraph)
+        if len(points) == 0:
+            raise InputError(out, "the selected objects have no faces or vertices")
+        if settings.views > 0:
+            raise InputError(
+                out,
+                f"the selection is a point cloud ({len(points)} vertices, no faces): there is "
+                "nothing to render; 'Surface with SAP' takes it as it is (0 views)",
+            )
+        if not np.ptp(points, axis=0).max() > 0:
+            raise InputError(out, "the selected vertices all lie in one point")
+        return _cloud_steps(out, objects, settings, instance_id, points, normals)
     if not face_areas(verts, faces).sum() > 0:
         raise InputError(out, "the selected objects' faces have no area (nothing to sample or see)")
     loc, scale = cv.canonical_frame(verts)
@@ -390,6 +447,32 @@ def _render_steps(
         if created:
             with contextlib.suppress(Exception):
                 bpy.data.batch_remove(created)
+
+
+def _cloud_steps(
+    out: Path,
+    objects: list[Any],
+    settings: SelectionRenderSettings,
+    instance_id: str,
+    points: np.ndarray,
+    normals: np.ndarray | None,
+) -> Iterator[Progress]:
+    """Write the selection's vertices as a point-cloud instance (no mesh, no views)."""
+    yield Progress(0, 1, "preparing")
+    record = point_cloud_instance(
+        out / instance_id,
+        points,
+        normals,
+        params={
+            "objects": [o.name for o in objects],
+            "blend_file": bpy.data.filepath,
+            "blender_version": bpy.app.version_string,
+            "selection": "blender selection (vertices)",
+        },
+        seed=settings.seed,
+    )
+    _update_manifest(out, instance_id, record, {"selection": asdict(settings)}, settings.seed)
+    yield Progress(1, 1, f"wrote {out / instance_id} ({len(points)} points)")
 
 
 def instance_dir(out: str | Path, class_name: str, instance_name: str) -> Path:

@@ -292,6 +292,13 @@ def build_parser(methods: Sequence[str] | None = None) -> argparse.ArgumentParse
         "--instance", action="append", metavar="ID", help="<class>/<instance> (repeatable)"
     )
     which.add_argument("--split", choices=("train", "val", "test"))
+    which.add_argument(
+        "--input",
+        metavar="CLOUD",
+        help="reconstruct a point-cloud file instead (.ply, .npz, .xyz; with a method that reads "
+        "point clouds: --method sap, or --model/--checkpoint of ONet or ConvONet); no --dataset, "
+        "no metrics (there is no ground truth); the bundle is in the file's frame",
+    )
     rec.add_argument("--out", required=True, help="bundle directory (see above)")
     rec.add_argument(
         "--no-metrics", action="store_true", help="skip metrics (bundle.json metrics {})"
@@ -565,6 +572,8 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
+    if args.input is not None:
+        return _reconstruct_cloud_file(args)
     from core import evaluate
 
     trained, dataset, config, options = _load_for_inference(args)
@@ -588,6 +597,43 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         progress=progress_printer(args.progress_lines),
         report=print,
     )
+    return 0
+
+
+def _reconstruct_cloud_file(args: argparse.Namespace) -> int:
+    """``reconstruct --input CLOUD``: the file as a one-instance dataset, one bundle at --out."""
+    from core import evaluate
+    from core.cloud_input import cloud_dataset, source_record
+
+    if args.dataset is not None:
+        raise CLIError("reconstruct --input: give --input or --dataset, not both")
+    inp = Path(args.input)
+    with cloud_dataset(inp) as dataset:
+        args.dataset = str(dataset.root)
+        trained, dataset, config, options = _load_for_inference(args)
+        if "pointcloud" not in trained.spec.reconstruct_inputs:
+            raise CLIError(
+                f"reconstruct --input: {trained.spec.name} does not reconstruct from a point cloud "
+                f"(it reads {', '.join(trained.spec.reconstruct_inputs) or 'nothing'})"
+            )
+        instances = dataset.instances()
+        out = Path(args.out)
+        if out.resolve() == inp.resolve().parent or inp.resolve().is_relative_to(out.resolve()):
+            raise CLIError(f"{out}: the output folder holds the input {inp}; choose another")
+        targets = evaluate.bundle_targets(out, dataset, instances, single=True)
+        evaluate.prepare(trained, instances, config, options, None)
+        evaluate.reconstruct_instances(
+            trained,
+            dataset,
+            instances,
+            targets,
+            config,
+            options,
+            with_metrics=False,
+            progress=progress_printer(args.progress_lines),
+            report=print,
+            source=source_record(inp),
+        )
     return 0
 
 

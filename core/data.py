@@ -64,6 +64,19 @@ def noisy_subsample(
     return out
 
 
+def reconstruction_inputs(
+    instance: Instance, points: np.ndarray, n: int, noise: float, seed: int
+) -> np.ndarray:
+    """The (n, 3) float32 input cloud a method reconstructs ``instance`` from, out of its
+    pointcloud.npz ``points``: the benchmark's noisy subsample (std ``noise``), except for a
+    point-cloud instance (:meth:`datagen.dataset.Instance.is_point_cloud`, a user's cloud), whose
+    points are the input as given: subsampled to ``n`` when larger, never noised or repeated."""
+    rng = np.random.default_rng(seed)
+    if instance.is_point_cloud():
+        return noisy_subsample(points, n if len(points) > n else None, 0.0, rng)
+    return noisy_subsample(points, n, noise, rng)
+
+
 def load_points(instance: Instance) -> Points:
     """The instance's ``points.npz``, refusing one without query points."""
     p = instance.load_points()

@@ -138,7 +138,9 @@ def reconstruct_one(
         raise ValueError(
             f"method {spec.name!r} produces a mesh but returned none for {instance.id}"
         )
-    metrics = spec.evaluate(instance, rec, n_samples) if with_metrics else {}
+    # A point-cloud instance (a user's cloud) has no ground truth to score against.
+    scored = with_metrics and not instance.is_point_cloud()
+    metrics = spec.evaluate(instance, rec, n_samples) if scored else {}
     return rec, metrics
 
 
@@ -152,8 +154,10 @@ def bundle_for(
     options: Any,
     out: Path,
     preview_view: int = 0,
+    source: dict[str, Any] | None = None,
 ) -> Path:
-    """Write one reconstruction bundle (``core.bundle.write_bundle``) with full provenance."""
+    """Write one reconstruction bundle (``core.bundle.write_bundle``) with full provenance;
+    ``source`` adds to (or replaces) its source record (:func:`core.cloud_input.source_record`)."""
     from core.bundle import write_bundle
     from core.registry import config_to_dict
 
@@ -175,6 +179,7 @@ def bundle_for(
         source={
             "checkpoint": None if trained.path is None else str(Path(trained.path).resolve()),
             "checkpoint_iteration": int(trained.checkpoint["iteration"]),
+            **(source or {}),
         },
         views=rec.views,
         preview_view=preview_view,
@@ -234,15 +239,19 @@ def reconstruct_instances(
     preview_view: int = 0,
     progress: ProgressFn | None = None,
     report: Callable[[str], None] | None = None,
+    source: dict[str, Any] | None = None,
 ) -> list[tuple[Path, dict[str, Any]]]:
     """Reconstruct each instance into its bundle folder (checked with :func:`bundle_targets` and
-    :func:`prepare` by the caller); returns (bundle, metrics) per instance."""
+    :func:`prepare` by the caller); returns (bundle, metrics) per instance. ``source``: added to
+    every bundle's source record."""
     written = []
     for k, (inst, target) in enumerate(zip(instances, targets, strict=True)):
         rec, metrics = reconstruct_one(
             trained, inst, config, options, with_metrics=with_metrics, n_samples=n_samples
         )
-        bundle_for(trained, dataset, inst, rec, metrics, config, options, target, preview_view)
+        bundle_for(
+            trained, dataset, inst, rec, metrics, config, options, target, preview_view, source
+        )
         note = "".join(f" {k2} {metrics[k2]:.3f}" for k2 in ("iou", "psnr") if k2 in metrics)
         if progress:
             progress(k + 1, len(instances), f"reconstructed {inst.id}{note}")

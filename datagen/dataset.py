@@ -50,6 +50,10 @@ STATUSES = ("complete", "failed")
 TMP_PREFIX = ".tmp-"
 
 MANIFEST = "manifest.json"
+#: params.json "source" of an instance made from a bare point cloud (a scan, a vertices-only
+#: object in Blender; ``datagen.writers.point_cloud_instance``): pointcloud.npz is its only
+#: geometry (normals zero where the cloud had none), there is no mesh.ply and no ground truth.
+POINT_CLOUD_SOURCE = "point cloud"
 CAMERAS = "cameras.json"
 PARAMS = "params.json"
 MESH = "mesh.ply"
@@ -521,7 +525,7 @@ def _check_points_array(path: Path, name: str, a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _loc_scale(path: Path, z: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+def loc_scale_of(path: Path, z: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
     """The canonical frame's (loc (3,), scale) from an npz; world = canonical * scale + loc.
 
     Absent arrays mean the identity (the original ONet files); present ones must be a finite
@@ -546,7 +550,7 @@ def read_points(path: str | os.PathLike[str]) -> Points:
     occ = np.unpackbits(z["occupancies"])[: len(pts)].astype(bool)
     if len(occ) != len(pts):
         raise DatasetError(path, f"occupancies hold {len(occ)} bits for {len(pts)} points")
-    return Points(pts, occ, *_loc_scale(path, z))
+    return Points(pts, occ, *loc_scale_of(path, z))
 
 
 def write_pointcloud(path: str | os.PathLike[str], pc: PointCloud) -> None:
@@ -575,7 +579,7 @@ def read_pointcloud(path: str | os.PathLike[str]) -> PointCloud:
         raise DatasetError(path, f"normals {nrm.shape} do not match points {pts.shape}")
     if len(pts) == 0:
         raise DatasetError(path, "the point cloud is empty")
-    return PointCloud(pts, nrm, *_loc_scale(path, z))
+    return PointCloud(pts, nrm, *loc_scale_of(path, z))
 
 
 def _read_loc_scale(path: Path) -> tuple[np.ndarray, float]:
@@ -587,7 +591,7 @@ def _read_loc_scale(path: Path) -> tuple[np.ndarray, float]:
             arrays = {k: z[k] for k in ("loc", "scale") if k in z.files}
     except Exception as e:  # zipfile.BadZipFile, ValueError (pickled objects), OSError, ...
         raise DatasetError(path, f"not a readable .npz file ({e})") from None
-    return _loc_scale(path, arrays)
+    return loc_scale_of(path, arrays)
 
 
 #: Where an instance's canonical frame is stored, in the order readers look.
@@ -813,6 +817,11 @@ class Instance:
         if not isinstance(params, dict):
             raise DatasetError(self.root / PARAMS, "top level must be a JSON object")
         return params
+
+    def is_point_cloud(self) -> bool:
+        """Whether this instance was made from a bare point cloud (:data:`POINT_CLOUD_SOURCE`):
+        its pointcloud.npz is the input as given, not samples of a ground-truth mesh."""
+        return self.params().get("source") == POINT_CLOUD_SOURCE
 
     @property
     def mesh_path(self) -> Path:

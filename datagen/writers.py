@@ -72,6 +72,7 @@ class InstanceWriter:
         self.written: set[str] = set()
         self.frames: dict[str, tuple[np.ndarray, float]] = {}
         self.record: dict[str, Any] | None = None
+        self.source: Any = None  # params.json "source"
 
     def path(self, relative: str) -> Path:
         """Where the instance's file ``relative`` goes (e.g. for a renderer that writes it)."""
@@ -85,6 +86,7 @@ class InstanceWriter:
         text = json.dumps(params, indent=2, sort_keys=True, allow_nan=False) + "\n"
         ds.atomic_write_bytes(self.path(ds.PARAMS), text.encode())
         self.written.add(ds.PARAMS)
+        self.source = params.get("source")
 
     def write_mesh(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         """``mesh.ply``: the instance's triangles in its canonical frame."""
@@ -204,9 +206,11 @@ class InstanceWriter:
         """Write ``cameras.json`` and return the manifest record ``{"seed", "status": "complete",
         "views", "sha256": {relative path: hex digest} of every file (images too,
         :func:`instance_sha256`)}``. ValueError (naming the folder) when params.json, mesh.ply or
-        both point files are missing."""
-        missing = [n for n in (ds.PARAMS, ds.MESH) if n not in self.written]
-        if not self.frames:
+        both point files are missing (a point-cloud instance needs pointcloud.npz, no mesh)."""
+        cloud_only = self.source == ds.POINT_CLOUD_SOURCE
+        required = (ds.PARAMS, ds.POINTCLOUD) if cloud_only else (ds.PARAMS, ds.MESH)
+        missing = [n for n in required if n not in self.written]
+        if not self.frames and not cloud_only:
             missing.append(f"{ds.POINTCLOUD} or {ds.POINTS}")
         if missing:
             raise ValueError(
@@ -237,4 +241,91 @@ def new_instance(final: str | os.PathLike[str]) -> Iterator[InstanceWriter]:
     writer.root = Path(final)
 
 
-__all__ = ["InstanceWriter", "instance_sha256", "new_instance", "view_files"]
+def add_to_manifest(
+    root: str | os.PathLike[str],
+    instance_id: str,
+    record: dict[str, Any],
+    *,
+    seed: int,
+    settings: dict[str, Any],
+    source: str,
+    blender_version: str | None,
+) -> None:
+    """Add one instance's record to ``root/manifest.json`` (created when absent), read-modify-write
+    under the dataset's manifest lock as the renderer's runs do, so a render run writing the same
+    dataset at the same time loses neither's records. For instances written outside a render run
+    (the add-on's render selection, point-cloud inputs); ``source`` goes into a new manifest."""
+    from . import __version__
+    from .manifest import ManifestStore
+
+    root = Path(root)
+    base = ds.new_manifest(
+        seed=seed,
+        settings=settings,
+        classes=[],
+        generator_version=__version__,
+        blender_version=blender_version,
+        extra={"source": source},
+    )
+    store = ManifestStore(root, base)
+    store.classes.add(instance_id.split("/")[0])
+    with store.locked() as doc:  # re-reads an existing manifest under the lock
+        doc["instances"][instance_id] = record
+
+
+def point_cloud_instance(
+    final: str | os.PathLike[str],
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    *,
+    params: dict[str, Any],
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Write a point-cloud instance (:data:`datagen.dataset.POINT_CLOUD_SOURCE`) at ``final`` from
+    world-frame ``points`` (N, 3) and optional ``normals`` (N, 3; normalised here, zero rows stay
+    zero; all zero when None): pointcloud.npz in the points' canonical frame, params.json
+    (``params`` plus source, oriented, n_points, loc, scale), cameras.json with no views. Returns
+    the manifest record. ValueError on fewer than one finite point or mismatched normals."""
+    from . import conventions as cv
+
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise ValueError(f"points must be (N, 3) with N >= 1, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError(f"{int((~np.isfinite(pts)).any(1).sum())} points are NaN or infinite")
+    if normals is None:
+        nrm = np.zeros_like(pts)
+    else:
+        nrm = np.asarray(normals, dtype=np.float64)
+        if nrm.shape != pts.shape or not np.all(np.isfinite(nrm)):
+            raise ValueError(f"normals must be finite and shaped like the points {pts.shape}")
+        length = np.linalg.norm(nrm, axis=1, keepdims=True)
+        nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 1e-12)
+    loc, scale = cv.canonical_frame(pts)
+    canon = cv.world_to_canonical(pts, loc, scale)
+    with new_instance(final) as w:
+        w.write_params(
+            {
+                **params,
+                "source": ds.POINT_CLOUD_SOURCE,
+                "oriented": bool(normals is not None and np.any(nrm)),
+                "n_points": len(pts),
+                "loc": [float(x) for x in loc],
+                "scale": float(scale),
+            }
+        )
+        w.write_pointcloud(
+            ds.PointCloud(canon.astype(np.float32), nrm.astype(np.float32), loc, scale)
+        )
+        record = w.finish(seed=seed, cameras_extra={"source": ds.POINT_CLOUD_SOURCE})
+    return record
+
+
+__all__ = [
+    "InstanceWriter",
+    "add_to_manifest",
+    "instance_sha256",
+    "new_instance",
+    "point_cloud_instance",
+    "view_files",
+]

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset as TorchDataset
 
-from core.data import _key, load_shape, noisy_subsample
+from core.data import _key, load_shape, noisy_subsample, reconstruction_inputs
 from core.methods.convonet import (
     ConvONet,
     ConvONetConfig,
@@ -297,8 +297,13 @@ class ConvONetSceneSpec(OccupancySpec):
         check_input_cloud(
             cloud.points, instance.root / "pointcloud.npz", config.extraction.box_size
         )
-        rng = np.random.default_rng(options.input_seed)
-        inputs = noisy_subsample(cloud.points, config.data.n_inputs, config.data.input_noise, rng)
+        inputs = reconstruction_inputs(
+            instance,
+            cloud.points,
+            config.data.n_inputs,
+            config.data.input_noise,
+            options.input_seed,
+        )
         ex = config.extraction
         t0 = time.perf_counter()
         fn, n_windows = model.predict_scene_fn(inputs, float(cloud.scale))

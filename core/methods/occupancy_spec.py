@@ -22,7 +22,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from core.data import OccupancyDataset, noisy_subsample
+from core.data import OccupancyDataset, reconstruction_inputs
 from core.registry import MethodSpec, Reconstruction, RegistryError, bounded, check_config
 from datagen.dataset import Dataset, DatasetError, Instance
 
@@ -128,13 +128,18 @@ class OccupancySpec(MethodSpec):
             raise RegistryError(f"{self.name} {options.extraction} extraction: {problem}")
 
     def input_cloud(self, instance: Instance, config: Any, options: OccupancyOptions) -> np.ndarray:
-        """The noisy subsample of the instance's surface points the model reconstructs from."""
+        """The input cloud the model reconstructs from (:func:`core.data.reconstruction_inputs`)."""
         cloud = instance.load_pointcloud()  # rejects empty and NaN clouds, naming the file
         check_input_cloud(
             cloud.points, instance.root / "pointcloud.npz", config.extraction.box_size
         )
-        rng = np.random.default_rng(options.input_seed)
-        return noisy_subsample(cloud.points, config.data.n_inputs, config.data.input_noise, rng)
+        return reconstruction_inputs(
+            instance,
+            cloud.points,
+            config.data.n_inputs,
+            config.data.input_noise,
+            options.input_seed,
+        )
 
     def reconstruct(
         self,

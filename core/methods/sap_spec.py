@@ -4,7 +4,9 @@ no training: ``python -m core reconstruct --method sap --dataset DS --split test
 
 Settings (``-o KEY=VALUE``): the fit's ``grids`` and ``steps`` (comma-separated, one per
 stage), source points, mesh samples, sigma, lr, seed; the input's ``n_inputs`` noisy surface
-points (3,000, sigma 0.005: the README demo's setting for every method).
+points (3,000, sigma 0.005: the README demo's setting for every method). A point-cloud instance
+(``reconstruct --input cloud.ply``, a vertices-only selection in Blender) is fitted as given, up
+to ``n_inputs`` of its points and no noise (:func:`core.data.reconstruction_inputs`).
 """
 
 from __future__ import annotations
@@ -12,10 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-import numpy as np
 import torch
 
-from core.data import noisy_subsample
+from core.data import reconstruction_inputs
 from core.methods.occupancy_spec import check_input_cloud
 from core.registry import (
     MethodSpec,
@@ -109,8 +110,13 @@ class SAPSpec(MethodSpec):
 
         cloud = instance.load_pointcloud()
         check_input_cloud(cloud.points, instance.root / "pointcloud.npz", CANONICAL_SPAN)
-        rng = np.random.default_rng(options.input_seed)
-        inputs = noisy_subsample(cloud.points, config.data.n_inputs, config.data.input_noise, rng)
+        inputs = reconstruction_inputs(
+            instance,
+            cloud.points,
+            config.data.n_inputs,
+            config.data.input_noise,
+            options.input_seed,
+        )
         f = config.fit
         optim = SAPOptimConfig(
             grids=_ints(f.grids, "grids"),
@@ -123,7 +129,20 @@ class SAPSpec(MethodSpec):
             resample_every=f.resample_every,
             seed=f.seed,
         )
-        result = reconstruct_cloud(inputs, optim)
+        import sys
+
+        from tqdm import tqdm
+
+        # A bar per fit on stderr (a fit takes minutes): the add-on reads tqdm's lines too.
+        with tqdm(
+            total=sum(optim.steps), desc=f"SAP {instance.id}", file=sys.stderr, mininterval=0.5
+        ) as bar:
+
+            def step(done: int, total: int, loss: float) -> None:
+                bar.update(done - bar.n)
+                bar.set_postfix_str(f"chamfer {loss:.4f}", refresh=False)
+
+            result = reconstruct_cloud(inputs, optim, progress=step)
         return Reconstruction(
             mesh=result.mesh,
             extras={

@@ -523,7 +523,71 @@ def test_surface_the_selection_with_sap(addon, real_core, scratch: Path, tmp_pat
     co = np.array([tuple(obj.matrix_world @ p.co) for p in obj.data.vertices])
     centre = np.array([0.3, -0.2, 0.5])
     assert np.all(np.abs(co - centre) <= np.array([1.2, 0.7, 0.7]))  # around the 2 x 1 x 1 box
+    # Beside the input with the input's transform: the cube's matrix, its name.
+    cube = bpy.data.objects["Cube"]
+    np.testing.assert_allclose(np.array(obj.matrix_world), np.array(cube.matrix_world), atol=1e-6)
+    assert obj.name.startswith("Cube (")
     assert list(scratch.iterdir()) == []
+
+
+def _vertex_cloud(with_normals: bool):
+    """A mesh object of 1,500 loose vertices on a sphere of radius 0.4 (no faces), moved, turned
+    and scaled, with a "normal" attribute when asked: a scan as Blender's PLY importer gives it."""
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(1500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    me = bpy.data.meshes.new("scan")
+    me.from_pydata((0.4 * d).tolist(), [], [])
+    if with_normals:
+        me.attributes.new("normal", "FLOAT_VECTOR", "POINT").data.foreach_set("vector", d.ravel())
+    obj = bpy.data.objects.new("scan", me)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.location, obj.rotation_euler, obj.scale = (1.0, 2.0, 0.5), (0.3, 0.0, 0.7), (1.5, 1.5, 1.5)
+    for o in bpy.context.selected_objects:
+        o.select_set(False)
+    obj.select_set(True)
+    bpy.context.view_layer.objects.active = obj
+    bpy.context.view_layer.update()
+    return obj
+
+
+def test_surface_a_vertices_only_object_with_sap(
+    addon, real_core, helpers, scratch: Path, tmp_path: Path
+) -> None:
+    """Issue 11: a point cloud (vertices only, here with a normal attribute; one without is
+    refused for rendering below and read by core's tests) surfaced with SAP: a closed mesh on
+    the sphere the points sample, with the cloud object's transform."""
+    import bmesh
+
+    scan = _vertex_cloud(with_normals=True)
+    out = tmp_path / "bundle"
+    r = bpy.ops.ns.reconstruct(
+        method="sap", source="SELECTION", selection_views=0, out=str(out), device="cpu",
+        mode="WAIT", timeout=240, options="grids=24 steps=60 lr=5e-3 n_source=800 n_mesh_samples=800",
+    )  # fmt: skip
+    assert r == {"FINISHED"}, r
+    b = read_bundle(out)
+    assert b.method == "sap" and b.metrics == {}  # a bare cloud has no ground truth
+    assert b.views() == []
+    (obj,) = [o for o in bpy.data.objects if o.name.startswith("scan (")]
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    assert len(bm.faces) > 0 and all(len(e.link_faces) == 2 for e in bm.edges)  # closed
+    bm.free()
+    np.testing.assert_allclose(np.array(obj.matrix_world), np.array(scan.matrix_world), atol=1e-6)
+    world = np.array([tuple(obj.matrix_world @ p.co) for p in obj.data.vertices])
+    radius = np.linalg.norm(world - np.array([1.0, 2.0, 0.5]), axis=1)  # 0.4 * 1.5 = 0.6
+    assert abs(np.median(radius) - 0.6) < 0.06, np.median(radius)
+    assert list(scratch.iterdir()) == []
+
+
+def test_rendering_a_vertices_only_selection_says_why_not(addon, helpers, tmp_path: Path) -> None:
+    _vertex_cloud(False)
+    before = helpers.scene_fingerprint()
+    with pytest.raises(RuntimeError, match=r"point cloud \(1500 vertices, no faces\)"):
+        bpy.ops.ns.render_selection(out=str(tmp_path / "ds"), views=2, mode="WAIT")
+    assert helpers.scene_fingerprint() == before
+    assert not (tmp_path / "ds").exists()
 
 
 def test_sap_needs_no_checkpoint_but_other_methods_do(addon, real_core, tmp_path: Path) -> None:
