@@ -5,10 +5,14 @@
    Beside it, in the same run, the plain reference formulation (numpy DFT matrices and loops,
    forward only) and the fast path at the reference's size (64^3, 5,000 points).
 2. SAP optimisation per object (``core.sap_optim`` defaults: grids 32/64/128, 150/150/60 steps)
-   on the first --objects test instances of a dataset from 3,000 noisy points: seconds (floor:
-   2 minutes per object), Chamfer-L1 and F@1% against the ground truth, watertight.
+   on the first --objects test instances of a dataset from 3,000 noisy points (sigma 0.005,
+   no normals): seconds (floor: 2 minutes per object), IoU, Chamfer-L1, NC and F@1% against the
+   ground truth, watertight. The baseline in the same run: screened Poisson (Kazhdan & Hoppe's
+   code through pymeshlab, depth 7 = 128^3, its defaults otherwise) on the same noisy points
+   *with their ground-truth normals*, which SAP never sees: the peer the SAP paper compares with.
+   pymeshlab is a bench-only dependency: ``.venv/bin/pip install -r requirements/bench.txt``.
 
-    .venv/bin/python bench/bench_dpsr.py [DATASET] [--objects 2] [--repeats 3]
+    .venv/bin/python bench/bench_dpsr.py [DATASET] [--objects 4] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -53,12 +57,29 @@ def time_dpsr(res: int, n: int, repeats: int, backward: bool) -> float:
     return best
 
 
+def screened_poisson(points: np.ndarray, normals: np.ndarray, depth: int = 7):
+    """Screened Poisson surface reconstruction (pymeshlab) of oriented points, as a trimesh."""
+    import pymeshlab
+    import trimesh
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(
+        pymeshlab.Mesh(
+            vertex_matrix=np.asarray(points, np.float64),
+            v_normals_matrix=np.asarray(normals, np.float64),
+        )
+    )
+    ms.generate_surface_reconstruction_screened_poisson(depth=depth)
+    m = ms.current_mesh()
+    return trimesh.Trimesh(m.vertex_matrix(), m.face_matrix(), process=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("dataset", nargs="?", default=str(ROOT / "out" / "demo" / "dataset"))
-    p.add_argument("--objects", type=int, default=2)
+    p.add_argument("--objects", type=int, default=4)
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args(argv)
     print(f"# bench_dpsr: torch threads {torch.get_num_threads()}; versions {versions()}\n")
@@ -82,22 +103,55 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     dataset = Dataset(args.dataset)
     cfg = SAPOptimConfig()
+    try:
+        import pymeshlab
+    except ImportError:
+        print("\n(pymeshlab missing: pip install -r requirements/bench.txt; no Poisson baseline)")
+        pymeshlab = None
     print(
-        f"\n## SAP optimisation per object ({cfg.grids} grids, {cfg.steps} steps, 3,000 noisy inputs)\n"
+        f"\n## Per object: SAP ({cfg.grids} grids, {cfg.steps} steps) from 3,000 noisy points "
+        "without normals; screened Poisson (depth 7) from the same points with true normals\n"
     )
+    cols = ("iou", "chamfer_l1", "normal_consistency", "fscore@0.01")
     print(
-        "| instance | seconds | Chamfer-L1 | F@1% | NC | watertight |\n|---|---:|---:|---:|---:|---|"
+        "| instance | method | seconds | IoU | Chamfer-L1 | NC | F@1% | watertight |\n"
+        "|---|---|---:|---:|---:|---:|---:|---|"
     )
+    rows: dict[str, list[dict[str, float]]] = {"SAP": [], "screened Poisson": []}
     for inst in dataset.instances("test")[: args.objects]:
         cloud = inst.load_pointcloud()
-        inputs = noisy_subsample(cloud.points, 3000, 0.005, np.random.default_rng(0))
-        t0 = time.perf_counter()
-        result = reconstruct_cloud(inputs, cfg)
-        seconds = time.perf_counter() - t0
-        m = mesh_scores(result.mesh, inst, 100_000)
+        rng = np.random.default_rng(0)
+        idx = rng.choice(len(cloud.points), 3000, replace=False)
+        inputs = noisy_subsample(cloud.points[idx], None, 0.005, rng)
+        runs = [("SAP", lambda x=inputs: reconstruct_cloud(x, cfg).mesh)]
+        if pymeshlab is not None:
+            runs.append(
+                ("screened Poisson", lambda x=inputs, n=cloud.normals[idx]: screened_poisson(x, n))
+            )
+        for name, run in runs:
+            t0 = time.perf_counter()
+            mesh = run()
+            seconds = time.perf_counter() - t0
+            m = mesh_scores(mesh, inst, 100_000)
+            rows[name].append({"seconds": seconds, **{k: m.get(k, np.nan) for k in cols}})
+            print(
+                f"| {inst.id} | {name} | {seconds:.1f} | {m.get('iou', np.nan):.3f} | "
+                f"{m['chamfer_l1']:.4f} | {m['normal_consistency']:.3f} | {m['fscore@0.01']:.3f} | "
+                f"{bool(mesh.is_watertight and mesh.is_volume)} |"
+            )
+    for name, rs in rows.items():
+        if rs:
+            mean = {k: float(np.mean([r[k] for r in rs])) for k in ("seconds", *cols)}
+            print(
+                f"| **mean** | {name} | {mean['seconds']:.1f} | {mean['iou']:.3f} | "
+                f"{mean['chamfer_l1']:.4f} | {mean['normal_consistency']:.3f} | "
+                f"{mean['fscore@0.01']:.3f} | |"
+            )
+    if rows["SAP"] and rows["screened Poisson"]:
+        sap = np.mean([r["chamfer_l1"] for r in rows["SAP"]])
+        spsr = np.mean([r["chamfer_l1"] for r in rows["screened Poisson"]])
         print(
-            f"| {inst.id} | {seconds:.1f} | {m['chamfer_l1']:.4f} | {m['fscore@0.01']:.3f} | "
-            f"{m['normal_consistency']:.3f} | {result.mesh.is_watertight and result.mesh.is_volume} |"
+            f"\nChamfer-L1 SAP / screened Poisson: {sap / spsr:.2f}x (<= 1: SAP at least as good)"
         )
     return 0
 
