@@ -187,16 +187,21 @@ def field_gradient(chi: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 
 
 def _zero_level(chi: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """scikit-image marching cubes of chi (r, r, r) at 0 on the periodic grid: vertices (V, 3)
-    in the unit cube, faces (F, 3) oriented outward (towards positive chi)."""
+    """scikit-image marching cubes of chi (r, r, r) at 0: vertices (V, 3) in the unit cube (node
+    i at i / r), faces (F, 3) oriented outward (towards positive chi).
+
+    The grid is padded with one layer of +0.5 (outside) on every side, so the mesh is closed
+    even where negative chi reaches the grid's border (an untrained network's field, points
+    pushed to the seam): it is capped there instead of left open. Where the field is positive
+    at the border, as DPSR's is for a shape inside the grid, the caps are empty and the result
+    is the plain zero level."""
     from skimage import measure
 
     res = chi.shape[0]
-    # Wrap one layer so the grid's last cell closes against its first (periodic).
-    grid = np.pad(chi.detach().cpu().double().numpy(), ((0, 1), (0, 1), (0, 1)), mode="wrap")
+    grid = np.pad(chi.detach().cpu().double().numpy(), 1, mode="constant", constant_values=0.5)
     verts, faces, _, _ = measure.marching_cubes(grid, level=0.0, allow_degenerate=False)
     # scikit-image's default winding ("descent") already faces towards increasing chi: outward.
-    return verts / res, np.ascontiguousarray(faces)
+    return (verts - 1.0) / res, np.ascontiguousarray(faces)
 
 
 class _MarchingCubesBackward(torch.autograd.Function):
@@ -213,6 +218,7 @@ class _MarchingCubesBackward(torch.autograd.Function):
         n = field_gradient(chi.detach(), v)
         n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp(min=1e-12)
         dchi = -(grad_v * n).sum(-1)  # (V,): dv/dchi = -n
+        # Cap vertices past the last node wrap to the first (the splat is periodic).
         grid = splat((v % 1.0)[None], dchi[None, :, None], chi.shape[0])[0, 0]
         return grid, None
 

@@ -427,16 +427,17 @@ class LocalPoolPointnet(nn.Module):
 
 
 class LocalDecoder(nn.Module):
-    """Query points (B, N, 3) + feature maps -> occupancy logits (B, N)."""
+    """Query points (B, N, 3) + feature maps -> occupancy logits (B, N), or (B, N, out_dim)."""
 
-    def __init__(self, cfg: ConvONetModelConfig):
+    def __init__(self, cfg: ConvONetModelConfig, out_dim: int = 1):
         super().__init__()
         self.cfg = cfg
+        self.out_dim = out_dim  # 1: occupancy logits (B, N); more: (B, N, out_dim) (SAP's heads)
         hid = cfg.decoder_hidden
         self.fc_p = nn.Linear(3, hid)
         self.fc_c = nn.ModuleList([nn.Linear(cfg.c_dim, hid) for _ in range(cfg.decoder_blocks)])
         self.blocks = nn.ModuleList([ResnetBlockFC(hid) for _ in range(cfg.decoder_blocks)])
-        self.fc_out = nn.Linear(hid, 1)
+        self.fc_out = nn.Linear(hid, out_dim)
 
     def features_at(self, p: torch.Tensor, features: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, N, C): the features at the query points, summed over the feature maps."""
@@ -450,11 +451,12 @@ class LocalDecoder(nn.Module):
 
     def mlp(self, p: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """Positions p (B, N, 3) as the network sees them and their features c (B, N, C) ->
-        logits (B, N)."""
+        logits (B, N) (or (B, N, out_dim))."""
         net = self.fc_p(p)
         for fc_c, block in zip(self.fc_c, self.blocks, strict=True):
             net = block(net + fc_c(c))
-        return self.fc_out(F.relu(net)).squeeze(-1)
+        out = self.fc_out(F.relu(net))
+        return out.squeeze(-1) if self.out_dim == 1 else out
 
 
 class ConvONet(nn.Module):
