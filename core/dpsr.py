@@ -25,6 +25,7 @@ matrices, a loop per point) that the fast path is tested against.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -47,19 +48,21 @@ def canonical_from_unit(u: torch.Tensor, span: float = CANONICAL_SPAN) -> torch.
 
 def _corners(points: torch.Tensor, res: int):
     """For each point, its 8 surrounding nodes (B, N, 8) flat indices (periodic) and trilinear
-    weights (B, N, 8)."""
+    weights (B, N, 8), corner (i, j, k) in {0, 1}^3 at position 4 i + 2 j + k."""
     x = points * res
     base = torch.floor(x)
-    frac = x - base
+    frac = x - base  # (B, N, 3)
     base = base.long()
-    idx, wts = [], []
-    for offset in itertools.product((0, 1), repeat=3):
-        o = torch.tensor(offset, device=points.device)
-        node = (base + o) % res
-        w = torch.where(o.bool(), frac, 1 - frac).prod(-1)
-        idx.append((node[..., 0] * res + node[..., 1]) * res + node[..., 2])
-        wts.append(w)
-    return torch.stack(idx, -1), torch.stack(wts, -1)
+    lo = base % res
+    hi = (base + 1) % res
+    # Per axis: the two node coordinates and their weights, (2, B, N) each.
+    node = [torch.stack((lo[..., a], hi[..., a])) for a in range(3)]
+    wt = [torch.stack((1 - frac[..., a], frac[..., a])) for a in range(3)]
+    idx = (node[0][:, None, None] * res + node[1][None, :, None]) * res + node[2][None, None, :]
+    w = wt[0][:, None, None] * wt[1][None, :, None] * wt[2][None, None, :]  # (2, 2, 2, B, N)
+    return idx.reshape(8, *points.shape[:-1]).movedim(0, -1), w.reshape(
+        8, *points.shape[:-1]
+    ).movedim(0, -1)
 
 
 def splat(points: torch.Tensor, values: torch.Tensor, res: int) -> torch.Tensor:
@@ -67,11 +70,11 @@ def splat(points: torch.Tensor, values: torch.Tensor, res: int) -> torch.Tensor:
     grid (B, C, r, r, r); each value is shared among its 8 surrounding nodes by its weights."""
     b, _, c = values.shape
     idx, w = _corners(points, res)  # (B, N, 8)
-    contrib = values[:, :, None, :] * w[..., None]  # (B, N, 8, C)
-    grid = values.new_zeros(b, res**3, c)
-    flat = idx.reshape(b, -1)
-    out = grid.scatter_add(1, flat[..., None].expand(-1, -1, c), contrib.reshape(b, -1, c))
-    return out.transpose(1, 2).reshape(b, c, res, res, res)
+    contrib = values.transpose(1, 2)[..., None] * w[:, None]  # (B, C, N, 8)
+    flat = idx.reshape(b, 1, -1).expand(-1, c, -1)
+    # Scattered straight into the (B, C, r^3) layout the FFT reads: no transposed copy of it.
+    grid = values.new_zeros(b, c, res**3).scatter_add(2, flat, contrib.reshape(b, c, -1))
+    return grid.view(b, c, res, res, res)
 
 
 def interpolate(grid: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -95,23 +98,51 @@ def gaussian_filter(k: torch.Tensor, res: int, sigma: float) -> torch.Tensor:
     return torch.exp(-0.5 * (2.0 * sigma * torch.linalg.vector_norm(k, dim=-1) / res) ** 2)
 
 
-def solve(v: torch.Tensor, sigma: float) -> torch.Tensor:
-    """The spectral Poisson solve: normal field (B, 3, r, r, r) -> chi (B, r, r, r), zero mean
-    (no shift or scale)."""
-    res = v.shape[-1]
-    spec = torch.fft.rfftn(v, dim=(2, 3, 4))  # (B, 3, r, r, r//2+1)
-    k = frequencies(res, v.dtype, v.device)
+@functools.lru_cache(maxsize=8)
+def _spectral_operator(res: int, sigma: float, dtype: torch.dtype, device: str) -> torch.Tensor:
+    """(3, r, r, r // 2 + 1) complex: the spectrum of the normal field's three components maps
+    to chi's by ``(op * spec).sum(0)``: the divergence ``i w_d``, the Gaussian, the inverse
+    Laplacian ``-1 / |w|^2``, and 0 at DC. Made once per grid (it costs as much as the solve)."""
+    k = frequencies(res, dtype, torch.device(device))
     w = 2.0 * math.pi * k  # d/dx in the unit cube is multiplication by i w
     # The first derivative of a real signal's Nyquist mode (even r) is not real: its i w is 0.
     wd = torch.where(k.abs() == res / 2, torch.zeros_like(w), w)
-    div = (1j * wd.permute(3, 0, 1, 2)[None] * spec).sum(1)  # (B, r, r, r//2+1)
-    if sigma > 0:
-        div = div * gaussian_filter(k, res, sigma)
     lap = -(w**2).sum(-1)
     lap[0, 0, 0] = 1.0  # the DC term is set to 0 below; avoid 0 / 0
-    phi = div / lap
-    phi[:, 0, 0, 0] = 0
-    return torch.fft.irfftn(phi, s=(res, res, res), dim=(1, 2, 3))
+    scalar = 1.0 / lap
+    if sigma > 0:
+        scalar = scalar * gaussian_filter(k, res, sigma)
+    scalar[0, 0, 0] = 0.0
+    return (1j * wd * scalar[..., None]).permute(3, 0, 1, 2).contiguous()
+
+
+def solve(v: torch.Tensor, sigma: float) -> torch.Tensor:
+    """The spectral Poisson solve: normal field (B, 3, r, r, r) -> chi (B, r, r, r), zero mean
+    (no shift or scale)."""
+    op = _spectral_operator(v.shape[-1], float(sigma), v.dtype, str(v.device))
+    return _SpectralSolve.apply(v, op)
+
+
+class _SpectralSolve(torch.autograd.Function):
+    """chi = irfftn(sum_d op_d * rfftn(v_d)): a circular convolution of each normal component
+    with a real kernel (op is Hermitian), so its adjoint is the convolution with the mirrored
+    kernel, ``irfftn(conj(op_d) * rfftn(g))``. Written out because autograd's rule for rfftn
+    runs full complex FFTs of all three components: this backward costs what the forward does
+    (one real FFT of g, three inverse ones). gradcheck in float64 checks it."""
+
+    @staticmethod
+    def forward(ctx, v: torch.Tensor, op: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(op)
+        res = v.shape[-1]
+        spec = torch.fft.rfftn(v, dim=(2, 3, 4))  # (B, 3, r, r, r//2+1)
+        return torch.fft.irfftn((op[None] * spec).sum(1), s=(res, res, res), dim=(1, 2, 3))
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):  # type: ignore[override]
+        (op,) = ctx.saved_tensors
+        res = g.shape[-1]
+        spec = torch.fft.rfftn(g, dim=(1, 2, 3))[:, None]  # (B, 1, r, r, r//2+1)
+        return torch.fft.irfftn(op.conj()[None] * spec, s=(res, res, res), dim=(2, 3, 4)), None
 
 
 def dpsr(
