@@ -6,8 +6,8 @@ published setting in ``../shared/reference/METHODS.md``).
 Shapes and frames: inputs (B, T, 3) noisy surface points in the canonical object frame. Each input
 point p gets ``n_offsets`` points p + d_k (|d_k| <= ``offset_scale`` per axis, canonical units,
 a tanh keeps them local) and each of those a unit normal, both from ConvONet's local features
-(:class:`core.methods.convonet.LocalPoolPointnet` + :class:`~core.methods.convonet.LocalDecoder`
-heads): (B, T * K, 3) oriented points. DPSR solves them on the grid's unit cube
+(:class:`core.methods.convonet.LocalPoolPointnet` + one :class:`~core.methods.convonet.LocalDecoder`
+head queried at the input points): (B, T * K, 3) oriented points. DPSR solves them on the grid's unit cube
 (:func:`core.dpsr.unit_from_canonical`) at ``psr_resolution`` with the Gaussian ``psr_sigma``:
 chi (B, r, r, r), negative inside, +0.5 at the grid corner. The loss is the mean squared error to
 the ground-truth chi: DPSR of the instance's dense oriented surface samples (pointcloud.npz,
@@ -71,18 +71,19 @@ class SAPNet(nn.Module):
         self.config = config if config is not None else SAPNetConfig()
         m = self.config.model
         self.encoder = LocalPoolPointnet(m)
-        self.offset_head = LocalDecoder(m, out_dim=3 * m.n_offsets)
-        self.normal_head = LocalDecoder(m, out_dim=3)
+        # One head at the input points: K offsets and K normals each (6 K numbers). Querying a
+        # second head at the K T new points cost five times the rest of a CPU training step.
+        self.head = LocalDecoder(m, out_dim=6 * m.n_offsets)
 
     def oriented_points(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """inputs (B, T, 3) canonical -> points (B, T K, 3) canonical and unit normals (B, T K, 3)."""
         m = self.config.model
         features = self.encoder(inputs)
-        raw = self.offset_head.mlp(inputs, self.offset_head.features_at(inputs, features))
         b, t = inputs.shape[:2]
-        offsets = torch.tanh(raw).view(b, t, m.n_offsets, 3) * m.offset_scale
+        raw = self.head(inputs, features).view(b, t, m.n_offsets, 6)
+        offsets = torch.tanh(raw[..., :3]) * m.offset_scale
         points = (inputs[:, :, None] + offsets).reshape(b, t * m.n_offsets, 3)
-        normals = self.normal_head(points, features)
+        normals = raw[..., 3:].reshape(b, t * m.n_offsets, 3)
         return points, F.normalize(normals, dim=-1, eps=1e-8)
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
