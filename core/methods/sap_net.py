@@ -141,31 +141,37 @@ class IndicatorCache:
         self.resolution = resolution
         self.root = root
         self.memory: dict[str, np.ndarray] = {}
+        self.digests: dict[tuple[str, int, int], str] = {}
 
     def get(self, pointcloud_path: Path, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         from datagen.dataset import atomic_write_bytes
 
-        digest = hashlib.sha256(Path(pointcloud_path).read_bytes()).hexdigest()
+        path = Path(pointcloud_path)
+        st = path.stat()
+        stamp = (str(path), st.st_mtime_ns, st.st_size)
+        digest = self.digests.get(stamp)
+        if digest is None:  # hashed once per file version, not once per training item
+            digest = self.digests[stamp] = hashlib.sha256(path.read_bytes()).hexdigest()
         key = f"{digest}-{self.resolution}"
         grid = self.memory.get(key)
         if grid is not None:
             return grid
-        path = None if self.root is None else self.root / f"{key}.npy"
-        if path is not None and path.is_file():
+        cached = None if self.root is None else self.root / f"{key}.npy"
+        if cached is not None and cached.is_file():
             try:
-                grid = np.load(path, allow_pickle=False)
+                grid = np.load(cached, allow_pickle=False)
             except (OSError, ValueError):
                 grid = None  # a damaged cache file is made again
             if grid is not None and grid.shape != (self.resolution,) * 3:
                 grid = None
         if grid is None:
             grid = indicator_grid(points, normals, self.resolution)
-            if path is not None:
+            if cached is not None:
                 import io
 
                 buf = io.BytesIO()
                 np.save(buf, grid)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_bytes(path, buf.getvalue())
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes(cached, buf.getvalue())
         self.memory[key] = grid
         return grid

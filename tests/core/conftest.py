@@ -249,6 +249,18 @@ def make_synthetic_dataset(
     return ds.Dataset(root)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache_dir(tmp_path_factory: pytest.TempPathFactory):
+    """Learned SAP's ground-truth grids go to a session temporary, never the user's cache."""
+    old = os.environ.get("NS_CACHE_DIR")
+    os.environ["NS_CACHE_DIR"] = str(tmp_path_factory.mktemp("ns-cache"))
+    yield
+    if old is None:
+        os.environ.pop("NS_CACHE_DIR", None)
+    else:
+        os.environ["NS_CACHE_DIR"] = old
+
+
 @pytest.fixture(scope="session")
 def synthetic_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A read-only 5-instance dataset (3 train, 1 val, 1 test), shared by the session.
