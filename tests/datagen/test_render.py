@@ -163,6 +163,36 @@ def test_depth_is_exact_at_pixel_centres(rendered, name) -> None:
     assert np.percentile(rel, 99) < 1e-4
 
 
+def test_srn_rays_meet_the_mesh_at_the_rendered_depth(rendered) -> None:
+    """Issue 12: core.rays (SRN's rays, in an instance's canonical frame) through every pixel
+    centre of a Cycles-rendered view, with the scene moved and scaled into a world frame
+    (loc, scale), reach the canonical ground-truth mesh at the rendered planar depth:
+    t = depth * depth_to_t, to 1e-5 of the scene's scale where the ray hits."""
+    from core.rays import view_rays
+
+    path, _ = rendered["chair"]
+    inst = _instance(path)
+    mesh = inst.load_mesh()  # canonical = this renderer's world
+    loc, scale = np.array([0.3, -1.2, 0.7]), 2.5
+    A = cv.similarity(scale, None, loc)  # canonical -> the moved world
+    errs = []
+    for i, v in enumerate(inst.views()):
+        depth = inst.load_depth(i) * scale  # planar depth in the moved world
+        c2w = cv.transform_pose(v.c2w, A)
+        o, d, to_t = view_rays(v.K, c2w, v.width, v.height, loc, scale)
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+        t = depth.reshape(-1) * to_t
+        fg = t > 0
+        hit = o[fg] + t[fg, None] * d[fg]
+        dist, _ = _closest(mesh, hit)
+        errs.append(dist)
+    err = np.concatenate(errs)
+    assert np.median(err) < 1e-5 and np.percentile(err, 99) < 1e-4, (
+        np.median(err),
+        np.percentile(err, 99),
+    )
+
+
 @pytest.mark.parametrize("name", ["chair", "sphere"])
 def test_alpha_covers_visible_vertices_and_agrees_with_depth(rendered, name) -> None:
     path, _ = rendered[name]

@@ -1,0 +1,314 @@
+"""Registers Scene Representation Networks (:mod:`core.methods.srn`) as ``srn``, a method that
+produces images: ``python -m core train srn --dataset DS`` (class mode: one latent per training
+instance) or ``--model.single-scene true`` (one scene, no hypernetwork); ``reconstruct`` renders
+an instance's views into the bundle's ``views/`` and ``eval`` scores them with PSNR and SSIM.
+
+Data: each training item is one training instance, one of its training views (every
+``data.holdout``-th view is held out) reduced to ``data.resolution`` with its intrinsics
+(:func:`core.rays.resample_view`), and ``data.n_rays`` random pixels of it: rays in the
+instance's canonical frame (:func:`core.rays.view_rays`) and their colours composited on white,
+in [-1, 1] as SRN trains. Validation: PSNR of the held-out views of the training instances at
+``data.resolution``. Reconstruction: a training instance is rendered with its own latent;
+another one (unseen) is fitted first, few-shot: the networks frozen, a fresh latent fitted to
+``shots`` of its views (``fit_steps`` Adam steps), and its other views rendered.
+
+The latents' instance ids are part of the model config (``model.latent_ids``, written by
+training), so a checkpoint says which instance each latent is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset as TorchDataset
+
+from core.data import _key
+from core.methods.srn import SRN, SRNConfig, SRNDataConfig, SRNLossConfig, SRNModelConfig
+from core.rays import resample_view, view_rays
+from core.registry import (
+    MethodSpec,
+    Reconstruction,
+    RegistryError,
+    bounded,
+    check_config,
+    register_method,
+)
+from datagen.dataset import CAMERAS, Dataset, DatasetError, Instance, composite
+
+
+@dataclass
+class SRNModelSettings(SRNModelConfig):
+    latent_ids: str = ""  # comma-separated instance ids of the latents (set by training)
+
+
+@dataclass
+class SRNMethodConfig(SRNConfig):
+    model: SRNModelSettings = field(default_factory=SRNModelSettings)
+    loss: SRNLossConfig = field(default_factory=SRNLossConfig)
+    data: SRNDataConfig = field(default_factory=SRNDataConfig)
+
+
+@dataclass
+class SRNOptions:
+    """Reconstruction options: ``shots`` views fit an unseen instance's latent (views 0 .. shots-1
+    of it; they are not rendered or scored), in ``fit_steps`` Adam steps at ``fit_lr`` with
+    ``fit_rays`` rays per step; ``chunk`` rays per forward pass when rendering."""
+
+    shots: int = bounded(2, ge=1)
+    fit_steps: int = bounded(300, ge=1)
+    fit_lr: float = bounded(1e-3, gt=0)
+    fit_rays: int = bounded(2048, ge=1)
+    chunk: int = bounded(8192, ge=1)
+    seed: int = bounded(0, ge=0)
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+@dataclass
+class ViewRays:
+    """One view at some resolution: rays (HW, 3) x 2 canonical, colours (HW, 3) in [-1, 1]."""
+
+    origins: np.ndarray
+    directions: np.ndarray
+    rgb: np.ndarray
+    width: int
+    height: int
+
+
+def load_view(instance: Instance, i: int, resolution: int | None) -> ViewRays:
+    """View ``i`` of ``instance`` reduced to ``resolution`` pixels across (None: as stored)."""
+    v = instance.views()[i]
+    image = composite(instance.load_rgba(i))
+    if image.shape[:2] != (v.height, v.width):
+        raise DatasetError(
+            instance.path(v.rgb or CAMERAS),
+            f"image is {image.shape[1]} x {image.shape[0]}, cameras.json says {v.width} x {v.height}",
+        )
+    factor = 1 if resolution is None else v.width // resolution
+    if resolution is not None and (v.width % resolution or factor < 1):
+        raise DatasetError(
+            instance.path(CAMERAS),
+            f"views[{i}] is {v.width} px wide: data.resolution {resolution} must divide it",
+        )
+    image, K = resample_view(image, v.K, factor)
+    loc, scale = instance.frame()
+    o, d, _ = view_rays(K, v.c2w, image.shape[1], image.shape[0], loc, scale)
+    return ViewRays(
+        o.astype(np.float32),
+        d.astype(np.float32),
+        (image.reshape(-1, 3) * 2.0 - 1.0).astype(np.float32),
+        image.shape[1],
+        image.shape[0],
+    )
+
+
+def split_views(n: int, holdout: int) -> tuple[list[int], list[int]]:
+    """(training view indices, held-out ones): every ``holdout``-th view (from view holdout-1)."""
+    held = [i for i in range(n) if holdout and i % holdout == holdout - 1]
+    return [i for i in range(n) if i not in held], held
+
+
+class RayDataset(TorchDataset):
+    """Items ``{"idx", "origins", "directions", "rgb"}``: ``n_rays`` random rays of one training
+    view of training instance ``idx`` (random per (seed, epoch, index)), or every ray of one view
+    (``rays=None``: a validation item over ``items`` = [(instance index, view index)])."""
+
+    def __init__(
+        self,
+        instances: list[Instance],
+        config: SRNMethodConfig,
+        seed: int,
+        items: list[tuple[int, int]] | None = None,
+    ) -> None:
+        d = config.data
+        self.instances, self.seed, self.n_rays = instances, seed, d.n_rays
+        self.items = items
+        self.views: dict[tuple[int, int], ViewRays] = {}
+        self.train_views: list[list[int]] = []
+        for k, inst in enumerate(instances):
+            n = len(inst.views())
+            if n == 0:
+                raise DatasetError(inst.path(CAMERAS), "has no views; SRN trains on posed images")
+            train, _ = split_views(n, d.holdout)
+            if not train:
+                raise DatasetError(inst.path(CAMERAS), f"{n} views leave none to train on")
+            self.train_views.append(train)
+            for i in train if items is None else [v for kk, v in items if kk == k]:
+                self.views[(k, i)] = load_view(inst, i, d.resolution)
+
+    def __len__(self) -> int:
+        return len(self.instances) if self.items is None else len(self.items)
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        epoch, index = _key(key)
+        if self.items is not None:
+            k, i = self.items[index]
+            v = self.views[(k, i)]
+            return {"idx": k, "origins": v.origins, "directions": v.directions, "rgb": v.rgb}
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        rng = np.random.default_rng([self.seed, epoch, index])
+        i = self.train_views[index][rng.integers(len(self.train_views[index]))]
+        v = self.views[(index, i)]
+        pick = rng.choice(len(v.rgb), size=self.n_rays, replace=self.n_rays > len(v.rgb))
+        return {
+            "idx": index,
+            "origins": v.origins[pick],
+            "directions": v.directions[pick],
+            "rgb": v.rgb[pick],
+        }
+
+
+@torch.no_grad()
+def render_rays(
+    model: SRN, z: torch.Tensor | None, origins: np.ndarray, directions: np.ndarray, chunk: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Colours (N, 3) in [0, 1] and distances (N,) of N rays, in chunks, without gradients."""
+    device = next(model.parameters()).device
+    rgb, t = [], []
+    for s in range(0, len(origins), chunk):
+        o = torch.as_tensor(origins[s : s + chunk], device=device)[None]
+        d = torch.as_tensor(directions[s : s + chunk], device=device)[None]
+        out = model.render(z, o, d)
+        rgb.append(((out["rgb"][0] + 1) / 2).clamp(0, 1).cpu().numpy())
+        t.append(out["t"][0].cpu().numpy())
+    return np.concatenate(rgb), np.concatenate(t)
+
+
+def fit_latent(
+    model: SRN, views: list[ViewRays], options: SRNOptions, device: torch.device
+) -> torch.Tensor:
+    """Few-shot: a fresh latent (1, Z) fitted to ``views`` with the networks frozen."""
+    from core.nn import eval_mode
+
+    m = model.config.model
+    gen = torch.Generator().manual_seed(options.seed)
+    z = (0.01 * torch.randn(1, m.latent_dim, generator=gen)).to(device).requires_grad_()
+    opt = torch.optim.Adam([z], lr=options.fit_lr)
+    o = np.concatenate([v.origins for v in views])
+    d = np.concatenate([v.directions for v in views])
+    c = np.concatenate([v.rgb for v in views])
+    w = model.config.loss
+    for p in model.parameters():
+        p.requires_grad_(False)
+    try:
+        with eval_mode(model):
+            for _ in range(options.fit_steps):
+                pick = torch.randint(len(c), (options.fit_rays,), generator=gen).numpy()
+                out = model.render(
+                    z,
+                    torch.as_tensor(o[pick], device=device)[None],
+                    torch.as_tensor(d[pick], device=device)[None],
+                )
+                target = torch.as_tensor(c[pick], device=device)[None]
+                loss = w.rgb_weight * torch.nn.functional.mse_loss(out["rgb"], target)
+                loss = loss + w.latent_weight * (z**2).mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+    finally:
+        for p in model.parameters():
+            p.requires_grad_(True)
+    return z.detach()
+
+
+@register_method("srn")
+class SRNSpec(MethodSpec):
+    config_cls = SRNMethodConfig
+    options_cls = SRNOptions
+    val_metric = "psnr"
+    val_mode = "max"
+    train_defaults: ClassVar[dict[str, Any]] = {"optimizer": "adam", "lr": 5e-5, "batch_size": 4}
+    train_inputs: ClassVar[tuple[str, ...]] = ("views",)
+    reconstruct_inputs: ClassVar[tuple[str, ...]] = ("views",)
+    produces: ClassVar[tuple[str, ...]] = ("images",)
+
+    def build_model(self, config: SRNMethodConfig) -> SRN:
+        return SRN(config)
+
+    def build_datasets(
+        self, dataset: Dataset, config: SRNMethodConfig, train: Any
+    ) -> dict[str, RayDataset]:
+        ids = dataset.split("train")
+        m = config.model
+        if m.single_scene and len(ids) != 1:
+            raise RegistryError(
+                f"{dataset.root}: single-scene SRN trains on one instance; the train split has "
+                f"{len(ids)} (make a dataset of one, or use class mode)"
+            )
+        if m.latent_ids and m.latent_ids.split(",") != ids:
+            raise RegistryError(
+                f"{dataset.root}: the train split is not the instances this model's latents were "
+                "made for (model.latent_ids)"
+            )
+        m.latent_ids = ",".join(ids)
+        m.n_latents = 0 if m.single_scene else len(ids)
+        instances = [dataset.instance(i) for i in ids]
+        out = {"train": RayDataset(instances, config, train.seed)}
+        held = [
+            (k, i)
+            for k, inst in enumerate(instances)
+            for i in split_views(len(inst.views()), config.data.holdout)[1]
+        ]
+        if train.val_instances is not None:
+            held = [h for h in held if h[0] < train.val_instances]
+        if held:
+            out["val"] = RayDataset(instances, config, train.seed, items=held)
+        return out
+
+    def validate(
+        self, model: SRN, dataset: RayDataset, config: SRNMethodConfig, device: torch.device
+    ) -> dict[str, float]:
+        from core.metrics import psnr
+        from core.nn import eval_mode
+
+        scores = []
+        with eval_mode(model):
+            for j in range(len(dataset)):
+                item = dataset[j]
+                z = model.latent(torch.tensor([item["idx"]], device=device))
+                rgb, _ = render_rays(model, z, item["origins"], item["directions"], 8192)
+                scores.append(psnr(rgb, (item["rgb"] + 1) / 2))
+        return {"psnr": float(np.mean(scores))}
+
+    def reconstruct(
+        self,
+        model: SRN,
+        instance: Instance,
+        config: SRNMethodConfig,
+        options: SRNOptions,
+        device: torch.device,
+    ) -> Reconstruction:
+        from core.nn import eval_mode
+
+        ids = config.model.latent_ids.split(",") if config.model.latent_ids else []
+        n = len(instance.views())
+        if instance.id in ids:
+            z = model.latent(torch.tensor([ids.index(instance.id)], device=device))
+            shown, mode = list(range(n)), "training instance"
+        elif config.model.single_scene:
+            raise RegistryError(
+                f"{instance.id}: a single-scene SRN renders only its own scene ({ids[0] if ids else '?'})"
+            )
+        else:
+            if n <= options.shots:
+                raise DatasetError(
+                    instance.path(CAMERAS),
+                    f"has {n} views: {options.shots}-shot fitting leaves none to render",
+                )
+            fit = [load_view(instance, i, config.data.resolution) for i in range(options.shots)]
+            z = fit_latent(model, fit, options, device)
+            shown, mode = list(range(options.shots, n)), f"{options.shots}-shot"
+        views: dict[str, np.ndarray] = {}
+        with eval_mode(model):
+            for i in shown:
+                v = load_view(instance, i, None)
+                rgb, _ = render_rays(model, z, v.origins, v.directions, options.chunk)
+                views[f"{i:06d}"] = rgb.reshape(v.height, v.width, 3)
+        return Reconstruction(
+            mesh=None, views=views, extras={"srn_mode": mode, "views": len(views)}
+        )

@@ -1,0 +1,163 @@
+"""Scene Representation Networks (issue 12): the published pieces and their initialisation,
+gradients everywhere, a single scene that learns, and class mode trained, rendered (a training
+instance with its latent, an unseen one fitted few-shot) and scored through the real CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from core.cli import main
+from core.methods.srn import SRN, SRNConfig, SRNModelConfig
+from core.rays import resample_view
+from datagen import dataset as ds
+
+TINY = SRNModelConfig(
+    latent_dim=8,
+    phi_hidden=16,
+    phi_layers=3,
+    hyper_hidden=16,
+    lstm_hidden=8,
+    tracing_steps=4,
+    generator_hidden=16,
+    generator_layers=2,
+    n_latents=3,
+)
+FLAGS = [
+    "--model.latent-dim", "8", "--model.phi-hidden", "16", "--model.phi-layers", "3",
+    "--model.hyper-hidden", "16", "--model.lstm-hidden", "8", "--model.tracing-steps", "4",
+    "--model.generator-hidden", "16", "--model.generator-layers", "2",
+    "--data.resolution", "24", "--data.n-rays", "128", "--data.holdout", "3", "--batch-size", "2",
+]  # fmt: skip
+
+
+def test_published_initialisation_and_gradients_everywhere() -> None:
+    torch.manual_seed(0)
+    model = SRN(SRNConfig(model=TINY))
+    h = TINY.lstm_hidden
+    lstm = model.marcher.lstm
+    forget = lstm.bias_ih[h : 2 * h] + lstm.bias_hh[h : 2 * h]
+    torch.testing.assert_close(forget, torch.ones(h))
+    assert model.latents.weight.std().item() == pytest.approx(0.01, rel=0.5)
+    last = model.hyper[1].net[-1].weight  # kaiming fan-in std sqrt(2 / 16), scaled by 0.1
+    assert last.std().item() == pytest.approx(0.1 * np.sqrt(2 / 16), rel=0.2)
+    o = torch.tensor([[[0.0, 0.0, -2.0]]]).expand(2, 10, 3).contiguous()
+    d = torch.nn.functional.normalize(
+        torch.randn(2, 10, 3) * 0.1 + torch.tensor([0, 0, 1.0]), dim=-1
+    )
+    batch = {
+        "idx": torch.tensor([0, 2]),
+        "origins": o,
+        "directions": d,
+        "rgb": torch.zeros(2, 10, 3),
+    }
+    loss, stats = model.loss(batch)
+    assert np.isfinite(stats["psnr"]) and stats["loss"] == pytest.approx(float(loss.detach()))
+    loss.backward()
+    for name, p in model.named_parameters():
+        if name.startswith("latents"):
+            assert p.grad[[0, 2]].abs().sum() > 0 and p.grad[1].abs().sum() == 0  # only theirs
+        else:
+            assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    model.eval()
+    out = model.render(model.latent(torch.tensor([0])), o[:1], d[:1])
+    assert len(out["steps"]) == TINY.tracing_steps + 1
+    torch.testing.assert_close(out["steps"][0], torch.full((1, 10), 0.05))  # the mean start
+
+
+def test_resampling_keeps_the_pixel_centre_convention() -> None:
+    """A 2 x 2 block's mean sits at the block's centre: K' = K / 2 in its first two rows."""
+    K = np.array([[50.0, 0, 24.3], [0, 52.0, 23.9], [0, 0, 1]])
+    img = np.random.default_rng(0).random((48, 48, 3))
+    small, K2 = resample_view(img, K, 2)
+    assert small.shape == (24, 24, 3)
+    np.testing.assert_allclose(small[3, 5], img[6:8, 10:12].mean((0, 1)))
+    # The point the block's centre sees: (u, v) = (2 * 5 + 1, 2 * 3 + 1) in the full image.
+    ray_full = np.linalg.solve(K, [11.0, 7.0, 1.0])
+    ray_small = np.linalg.solve(K2, [5.5, 3.5, 1.0])
+    np.testing.assert_allclose(ray_small, ray_full)
+    with pytest.raises(ValueError, match="cannot be reduced"):
+        resample_view(img[:47], K, 2)
+
+
+@pytest.fixture(scope="module")
+def trained(synthetic_dataset: Path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("srn") / "run"
+    argv = ["train", "srn", "--dataset", str(synthetic_dataset), "--out", str(out)]
+    argv += ["--iterations", "30", "--validate-every", "15", "--checkpoint-every", "15"]
+    assert main([*argv, "--lr", "1e-3", "--no-progress-bar", *FLAGS]) == 0
+    return out
+
+
+def test_class_mode_trains_renders_and_fits_unseen_instances(
+    trained: Path, synthetic_dataset: Path, tmp_path: Path
+) -> None:
+    log = [json.loads(line) for line in (trained / "log.jsonl").read_text().splitlines()]
+    val = [r["val_psnr"] for r in log if "val_psnr" in r]
+    assert len(val) == 2 and all(np.isfinite(val))
+    data = ds.Dataset(synthetic_dataset)
+    ckpt = str(trained / "model_best.pt")
+    bundles = tmp_path / "bundles"
+    train_id, test_id = data.split("train")[0], data.split("test")[0]
+    opts = ["-o", "fit_steps=5", "-o", "fit_rays=64", "-o", "shots=2"]
+    for iid in (train_id, test_id):
+        argv = ["reconstruct", "--checkpoint", ckpt, "--instance", iid, "--out", str(bundles / iid)]
+        assert main([*argv, *opts]) == 0
+    seen = json.loads((bundles / train_id / "bundle.json").read_text())
+    unseen = json.loads((bundles / test_id / "bundle.json").read_text())
+    assert seen["reconstruction"]["srn_mode"] == "training instance"
+    assert unseen["reconstruction"]["srn_mode"] == "2-shot"
+    assert len([f for f in seen["files"] if f.startswith("view_")]) == 6
+    # Two-shot: views 0 and 1 fit the latent; only the other four are rendered and scored.
+    assert sorted(f for f in unseen["files"] if f.startswith("view_")) == [
+        f"view_{i:06d}" for i in range(2, 6)
+    ]
+    assert 0 < unseen["metrics"]["psnr"] < 60 and unseen["metrics"]["views_scored"] == 4
+    ev = tmp_path / "eval"
+    assert main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(ev), *opts]) == 0
+    metrics = json.loads((ev / "metrics.json").read_text())
+    assert metrics["method"] == "srn" and "psnr" in metrics["mean"]
+
+
+def test_single_scene_mode_learns_its_scene(make_dataset, synth, tmp_path: Path) -> None:
+    """One instance, no hypernetwork: 150 steps at 1e-3 raise the held-out views' PSNR by 3 dB
+    over the first validation (a white-background image of a coloured object)."""
+    spec = synth.DEFAULT_INSTANCES[0]
+    root = tmp_path / "one"
+    make_dataset(root, [spec], n_views=6, image_size=24)
+    out = tmp_path / "run"
+    argv = ["train", "srn", "--dataset", str(root), "--out", str(out), "--iterations", "150"]
+    argv += ["--validate-every", "1", "--checkpoint-every", "150", "--lr", "1e-3"]
+    assert main([*argv, "--no-progress-bar", "--model.single-scene", *FLAGS]) == 0
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    val = [r["val_psnr"] for r in log if "val_psnr" in r]
+    assert max(val[-10:]) > val[0] + 3.0, (val[0], max(val[-10:]))
+
+
+def test_bad_inputs_are_named(
+    synthetic_dataset: Path, copy_dataset, tmp_path: Path, capsys
+) -> None:
+    # A resolution that does not divide the views' width.
+    argv = ["train", "srn", "--dataset", str(synthetic_dataset), "--out", str(tmp_path / "a")]
+    assert main([*argv, *FLAGS, "--data.resolution", "20"]) == 1
+    assert "must divide it" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    # Single-scene mode on a dataset of several instances.
+    argv = ["train", "srn", "--dataset", str(synthetic_dataset), "--out", str(tmp_path / "b")]
+    assert main([*argv, *FLAGS, "--model.single-scene"]) == 1
+    assert "single-scene SRN trains on one instance" in capsys.readouterr().err
+    # An image whose size disagrees with its camera.
+    root = copy_dataset()
+    iid = ds.Dataset(root).split("train")[0]
+    from PIL import Image
+
+    Image.new("RGBA", (40, 48)).save(root / iid / "rgb" / "000000.png")
+    argv = ["train", "srn", "--dataset", str(root), "--out", str(tmp_path / "c")]
+    assert main([*argv, *FLAGS]) == 1
+    err = capsys.readouterr().err
+    assert "000000.png" in err and "cameras.json says 48 x 48" in err
+    assert not (tmp_path / "c").exists()
