@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The test command: sets everything up, then runs
 #   1. the Blender-side suite (datagen + add-on) with bpy 4.5 LTS,
-#   2. the same suite with bpy 5.0 (API-change coverage),
+#   2. the tests of that suite that drive Blender, with bpy 5.0 (API-change coverage),
 #   3. the torch-side suite (core),
 #   4. ruff (lint, and the formatting `ruff format` gives).
 # Fails if any of them fails; pytest's "no tests collected" counts as a failure.
@@ -22,9 +22,16 @@ run() {  # run LABEL CMD...
   if [ $rc -ne 0 ]; then echo "=== FAILED ($rc): $*"; status=1; fi
 }
 run "Blender side, bpy 4.5" .venv/bin/python -m pytest -q tests/datagen tests/addon "$@"
+# bpy 5.0 (API-change coverage) runs every test that drives Blender: the add-on and the datagen
+# modules that render, build scenes or run Blender workers. The datagen tests that never touch
+# bpy (numpy-only formats, conventions, shapes, supervision; the same numpy pin in both venvs)
+# ran above and would only repeat themselves.
+bpy_datagen=(tests/datagen/test_blender_camera.py tests/datagen/test_cli.py
+             tests/datagen/test_leftovers.py tests/datagen/test_pipeline.py
+             tests/datagen/test_render.py)
 # The bpy 5.0 venv has no torch; add-on tests that launch `python -m core` use the main venv's.
 NS_TORCH_PYTHON="$root/.venv/bin/python" \
-  run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q tests/datagen tests/addon "$@"
+  run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q "${bpy_datagen[@]}" tests/addon "$@"
 run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
 run "ruff" .venv/bin/ruff check .
 run "ruff format" .venv/bin/ruff format --check .
