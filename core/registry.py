@@ -41,6 +41,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     import torch
     import trimesh
     from torch import nn
@@ -151,6 +153,19 @@ class MethodSpec:
         self, model: nn.Module, instance: Instance, config: Any, options: Any, device: torch.device
     ) -> Reconstruction:
         raise NotImplementedError
+
+    def snapshot(
+        self,
+        model: nn.Module,
+        dataset: torch.utils.data.Dataset,
+        config: Any,
+        device: torch.device,
+        out: Path,
+        iteration: int,
+    ) -> None:
+        """After each validation (rank 0): write pictures of the model's progress under ``out``
+        (the training folder), e.g. novel-view strips. Must not touch global RNG state. Default:
+        nothing."""
 
     def check_reconstruction(self, config: Any, options: Any) -> None:
         """Raise :class:`RegistryError` for settings that cannot run (a grid that cannot fit in

@@ -477,6 +477,9 @@ class Trainer:
         try:
             with preserved_rng():
                 metrics = self.spec.validate(self.model, self.val_set, self.config, self.device)
+                self.spec.snapshot(
+                    self.model, self.val_set, self.config, self.device, self.out, self.iteration
+                )
         finally:
             self.model.train(was_training)
         return {k: float(v) for k, v in metrics.items()}

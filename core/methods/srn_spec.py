@@ -19,6 +19,7 @@ training), so a checkpoint says which instance each latent is.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -55,9 +56,12 @@ class SRNMethodConfig(SRNConfig):
 class SRNOptions:
     """Reconstruction options: ``shots`` views fit an unseen instance's latent (views 0 .. shots-1
     of it; they are not rendered or scored), in ``fit_steps`` Adam steps at ``fit_lr`` with
-    ``fit_rays`` rays per step; ``chunk`` rays per forward pass when rendering."""
+    ``fit_rays`` rays per step; ``chunk`` rays per forward pass when rendering. The bundle also
+    gets the ray marcher's per-step depth of the first rendered view (``views/marcher_steps.png``)
+    and, with ``turntable`` N, N frames circling the object (``views/turntable_000.png`` ...)."""
 
     shots: int = bounded(2, ge=1)
+    turntable: int = bounded(0, ge=0)  # frames of a turntable (views "turntable_000", ...)
     fit_steps: int = bounded(300, ge=1)
     fit_lr: float = bounded(1e-3, gt=0)
     fit_rays: int = bounded(2048, ge=1)
@@ -309,6 +313,52 @@ class SRNSpec(MethodSpec):
                 v = load_view(instance, i, None)
                 rgb, _ = render_rays(model, z, v.origins, v.directions, options.chunk)
                 views[f"{i:06d}"] = rgb.reshape(v.height, v.width, 3)
-        return Reconstruction(
-            mesh=None, views=views, extras={"srn_mode": mode, "views": len(views)}
+        from core.methods.srn_render import render_camera, step_strip, turntable_poses
+
+        loc, scale = instance.frame()
+        first = instance.views()[shown[0]]
+        out = render_camera(
+            model, z, first.K, first.c2w, first.width, first.height, loc, scale, steps=True
         )
+        near, far = (first.near, first.far) if first.far > first.near else (0.0, 3.0 * scale)
+        views["marcher_steps"] = step_strip(out["steps"], near, far).astype(np.float32) / 255.0
+        if options.turntable:
+            radius = float(np.linalg.norm(first.c2w[:3, 3] - loc))
+            elevation = float(np.degrees(np.arcsin((first.c2w[2, 3] - loc[2]) / radius)))
+            for k, c2w in enumerate(turntable_poses(loc, radius, elevation, options.turntable)):
+                frame = render_camera(model, z, first.K, c2w, first.width, first.height, loc, scale)
+                views[f"turntable_{k:03d}"] = frame["rgb"]
+        return Reconstruction(
+            mesh=None,
+            views=views,
+            extras={"srn_mode": mode, "views": len(shown), "turntable": options.turntable},
+        )
+
+    def snapshot(
+        self,
+        model: SRN,
+        dataset: RayDataset,
+        config: SRNMethodConfig,
+        device: torch.device,
+        out: Path,
+        iteration: int,
+    ) -> None:
+        """``renders/iter_<iteration>.png``: up to four held-out views, ground truth above the
+        render (the novel views as training goes)."""
+        from core.methods.srn_render import strip, to_uint8, write_png
+        from core.nn import eval_mode
+
+        top, bottom = [], []
+        with eval_mode(model):
+            for j in range(min(4, len(dataset))):
+                item = dataset[j]
+                k, i = dataset.items[j] if dataset.items else (item["idx"], 0)
+                v = dataset.views[(k, i)]
+                z = model.latent(torch.tensor([item["idx"]], device=device))
+                rgb, _ = render_rays(model, z, item["origins"], item["directions"], 8192)
+                top.append(to_uint8((item["rgb"].reshape(v.height, v.width, 3) + 1) / 2))
+                bottom.append(to_uint8(rgb.reshape(v.height, v.width, 3)))
+        if top:
+            a, b = strip(top), strip(bottom)
+            gap = np.full((2, a.shape[1], 3), 255, np.uint8)
+            write_png(out / "renders" / f"iter_{iteration:06d}.png", np.concatenate([a, gap, b]))

@@ -110,12 +110,30 @@ def test_class_mode_trains_renders_and_fits_unseen_instances(
     seen = json.loads((bundles / train_id / "bundle.json").read_text())
     unseen = json.loads((bundles / test_id / "bundle.json").read_text())
     assert seen["reconstruction"]["srn_mode"] == "training instance"
-    assert unseen["reconstruction"]["srn_mode"] == "2-shot"
-    assert len([f for f in seen["files"] if f.startswith("view_")]) == 6
-    # Two-shot: views 0 and 1 fit the latent; only the other four are rendered and scored.
-    assert sorted(f for f in unseen["files"] if f.startswith("view_")) == [
-        f"view_{i:06d}" for i in range(2, 6)
+    # Pictures: a snapshot strip per validation, the marcher's per-step depths, a turntable.
+    assert sorted(p.name for p in (trained / "renders").iterdir()) == [
+        "iter_000015.png",
+        "iter_000030.png",
     ]
+    from PIL import Image
+
+    snap = Image.open(trained / "renders" / "iter_000030.png")
+    assert snap.size[1] == 2 * 24 + 2  # ground truth above render, 24 px views
+    steps = Image.open(bundles / train_id / "views" / "marcher_steps.png")
+    assert steps.size == (5 * 48 + 4 * 2, 48)  # 4 steps + the start, at the view's 48 px
+    turn = tmp_path / "turn"
+    argv = ["reconstruct", "--checkpoint", ckpt, "--instance", train_id, "--out", str(turn)]
+    assert main([*argv, "-o", "turntable=3"]) == 0
+    frames = sorted(p.name for p in (turn / "views").glob("turntable_*.png"))
+    assert frames == ["turntable_000.png", "turntable_001.png", "turntable_002.png"]
+    assert unseen["reconstruction"]["srn_mode"] == "2-shot"
+
+    def rendered(doc):
+        return sorted(f for f in doc["files"] if f.startswith("view_0"))
+
+    assert len(rendered(seen)) == 6
+    # Two-shot: views 0 and 1 fit the latent; only the other four are rendered and scored.
+    assert rendered(unseen) == [f"view_{i:06d}" for i in range(2, 6)]
     assert 0 < unseen["metrics"]["psnr"] < 60 and unseen["metrics"]["views_scored"] == 4
     ev = tmp_path / "eval"
     assert main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(ev), *opts]) == 0
