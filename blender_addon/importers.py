@@ -108,7 +108,10 @@ def world_transform(options: ImportOptions) -> np.ndarray:
 def transform_c2w(c2w: np.ndarray, options: ImportOptions) -> np.ndarray:
     """The same view in the transformed world: rotate the pose, scale only its position (a
     camera's matrix must stay rigid; scaling the world does not change what a camera sees)."""
-    return cv.transform_pose(c2w, world_transform(options))
+    A = world_transform(options)
+    if np.array_equal(A, np.eye(4)):  # the usual import (Z up, scale 1): nothing to move
+        return np.asarray(c2w, dtype=np.float64)
+    return cv.transform_pose(c2w, A)
 
 
 # ----------------------------------------------------------------------------------------------

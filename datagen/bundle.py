@@ -50,6 +50,7 @@ class Bundle:
     config: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     doc: dict[str, Any] = field(default_factory=dict)
+    _views: list[View] | None = field(default=None, repr=False, compare=False)
 
     def file(self, key: str) -> Path | None:
         rel = self.files.get(key)
@@ -73,8 +74,11 @@ class Bundle:
         }
 
     def views(self) -> list[View]:
-        path = self.file("cameras")
-        return [] if path is None else read_cameras(path)
+        """The source views (cameras.json), read once: reading validates every pose."""
+        if self._views is None:
+            path = self.file("cameras")
+            self._views = [] if path is None else read_cameras(path)
+        return list(self._views)
 
 
 def bundle_json(
