@@ -68,12 +68,38 @@ MODELS: dict[str, dict[str, Any]] = {
             "--no-progress-bar",
         ],
     },
+    "sap-objects": {
+        "summary": "learned Shape As Points (3-plane 64^2 encoder, DPSR at 128^3) for chairs, "
+        "tables, mugs and lamps from 3,000 noisy points",
+        "data": "out/train-objects",
+        "run": "out/models/sap-objects",
+        # The same 200 seed-1 instances as convonet-objects (its render command), so the two
+        # models are compared on the same data and held-out seeds.
+        "render": [
+            "-m", "datagen", "render", "out/train-objects", "--classes", "chair,table,mug,lamp",
+            "--instances", "50", "--views", "1", "--resolution", "64", "--samples", "4",
+            "--seed", "1", "--near-surface", "0.5", "--workers", "2", "--no-progress",
+        ],
+        # CPU-sized: batch 8 (published 32) and the 3-plane encoder (published: the 32^3 grid,
+        # whose 3D U-Net is 4x slower per step here); DPSR at 128^3 with sigma 2 as published.
+        "train": [
+            "-m", "core", "train", "sap-learned", "--dataset", "out/train-objects",
+            "--out", "out/models/sap-objects", "--iterations", "350",
+            "--validate-every", "50", "--checkpoint-every", "25", "--threads", "2",
+            "--batch-size", "8", "--lr", "5e-4", "--val-points", "20000", "--seed", "0",
+            "--model.features", "triplane", "--model.plane-resolution", "64",
+            "--no-progress-bar",
+        ],
+        # Ground-truth indicator grids (DPSR of each shape's 100,000 surface samples) are kept here.
+        "environment": {"NS_CACHE_DIR": "out/cache"},
+    },
 }  # fmt: skip
 
 
-def _run(argv: list[str]) -> None:
+def _run(argv: list[str], extra_env: dict[str, str] | None = None) -> None:
     print("+", PY, " ".join(argv), flush=True)
-    subprocess.run([PY, *argv], cwd=ROOT, env={**os.environ, **PINS}, check=True)
+    env = {**os.environ, **PINS, **(extra_env or {})}
+    subprocess.run([PY, *argv], cwd=ROOT, env=env, check=True)
 
 
 def machine() -> dict[str, Any]:
@@ -95,11 +121,11 @@ def machine() -> dict[str, Any]:
     }
 
 
-def _evaluate(name: str, checkpoint: Path, dataset: str, out: Path) -> dict[str, Any]:
+def _evaluate(name: str, checkpoint: Path, dataset: str, out: Path, env=None) -> dict[str, Any]:
     if out.exists():
         shutil.rmtree(out)  # our own evaluation folder under the run (core eval refuses others)
     _run(["-m", "core", "eval", "--checkpoint", str(checkpoint), "--dataset", dataset,
-          "--split", "test", "--out", str(out), "--threads", "2"])  # fmt: skip
+          "--split", "test", "--out", str(out), "--threads", "2"], env)  # fmt: skip
     metrics = json.loads((out / "metrics.json").read_text())
     return {
         "dataset": dataset,
@@ -131,8 +157,8 @@ def card(name: str) -> dict[str, Any]:
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     val = [(r["iteration"], r["val_iou"]) for r in log if "val_iou" in r]
     evaluation = {
-        "heldout": _evaluate(name, best, m["data"], run / "eval-heldout"),
-        "demo": _evaluate(name, best, "out/demo/dataset", run / "eval-demo"),
+        "heldout": _evaluate(name, best, m["data"], run / "eval-heldout", m.get("environment")),
+        "demo": _evaluate(name, best, "out/demo/dataset", run / "eval-demo", m.get("environment")),
     }
     last = torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")
     doc_card = {
@@ -144,7 +170,7 @@ def card(name: str) -> dict[str, Any]:
             "render": [PY, *m["render"]],
             "train": [PY, *m["train"]],
             "ship": [PY, "scripts/ship_model.py", "run", name],
-            "environment": PINS,
+            "environment": {**PINS, **m.get("environment", {})},
         },
         "training_data": {
             "dataset": m["data"],
@@ -259,7 +285,7 @@ def main() -> int:
     if args.action == "run":
         _run(m["render"])
         resume = ["--resume"] if (ROOT / m["run"] / "checkpoint.pt").exists() else []
-        _run([*m["train"], *resume])
+        _run([*m["train"], *resume], m.get("environment"))
     card(args.name)
     return 0
 
