@@ -282,6 +282,8 @@ MESH_COLUMNS = (
     ("fscore@0.02", "F@2%"),
 )
 IMAGE_COLUMNS = (("psnr", "PSNR (dB)"), ("ssim", "SSIM"))
+#: Metrics of rendered images (averaged over every instance, empty mesh or not).
+IMAGE_KEYS = ("psnr", "ssim", "views_scored")
 
 
 def eval_columns(produces: Sequence[str]) -> tuple[tuple[str, str], ...]:
@@ -345,6 +347,12 @@ def summarise(per: dict[str, dict[str, Any]]) -> dict[str, Any]:
     dominate the Chamfer mean (sqrt(3) against a few hundredths), so the two are never mixed."""
     rows = list(per.values())
     kept = [m for m in rows if not m.get("empty_mesh")]
+
+    def mean(members: list[dict[str, Any]], nonempty: list[dict[str, Any]]) -> dict[str, Any]:
+        # An empty mesh says nothing about rendered images: image metrics average every row.
+        images = {k: v for k, v in _mean_of(members).items() if k in IMAGE_KEYS}
+        return {**_mean_of(nonempty), **images}
+
     classes: dict[str, list[dict[str, Any]]] = {}
     for iid, m in per.items():
         classes.setdefault(iid.split("/", 1)[0], []).append(m)
@@ -352,12 +360,12 @@ def summarise(per: dict[str, dict[str, Any]]) -> dict[str, Any]:
     for cls, members in sorted(classes.items()):
         nonempty = [m for m in members if not m.get("empty_mesh")]
         per_class[cls] = {
-            **_mean_of(nonempty),
+            **mean(members, nonempty),
             "n_instances": len(members),
             "n_empty": len(members) - len(nonempty),
         }
     return {
-        "mean": _mean_of(kept),
+        "mean": mean(rows, kept),
         "mean_penalised": _mean_of(rows),
         "n_empty": len(rows) - len(kept),
         "n_instances": len(rows),

@@ -1,5 +1,5 @@
 """Registers Scene Representation Networks (:mod:`core.methods.srn`) as ``srn``, a method that
-produces images: ``python -m core train srn --dataset DS`` (class mode: one latent per training
+produces images (and a mesh from their depth, :mod:`core.methods.srn_mesh`): ``python -m core train srn --dataset DS`` (class mode: one latent per training
 instance) or ``--model.single-scene true`` (one scene, no hypernetwork); ``reconstruct`` renders
 an instance's views into the bundle's ``views/`` and ``eval`` scores them with PSNR and SSIM.
 
@@ -62,6 +62,7 @@ class SRNOptions:
 
     shots: int = bounded(2, ge=1)
     turntable: int = bounded(0, ge=0)  # frames of a turntable (views "turntable_000", ...)
+    mesh_resolution: int = bounded(128, ge=8, le=256)  # DPSR grid of the mesh from the depth
     fit_steps: int = bounded(300, ge=1)
     fit_lr: float = bounded(1e-3, gt=0)
     fit_rays: int = bounded(2048, ge=1)
@@ -229,7 +230,7 @@ class SRNSpec(MethodSpec):
     train_defaults: ClassVar[dict[str, Any]] = {"optimizer": "adam", "lr": 5e-5, "batch_size": 4}
     train_inputs: ClassVar[tuple[str, ...]] = ("views",)
     reconstruct_inputs: ClassVar[tuple[str, ...]] = ("views",)
-    produces: ClassVar[tuple[str, ...]] = ("images",)
+    produces: ClassVar[tuple[str, ...]] = ("images", "mesh")
 
     def build_model(self, config: SRNMethodConfig) -> SRN:
         return SRN(config)
@@ -307,12 +308,20 @@ class SRNSpec(MethodSpec):
             fit = [load_view(instance, i, config.data.resolution) for i in range(options.shots)]
             z = fit_latent(model, fit, options, device)
             shown, mode = list(range(options.shots, n)), f"{options.shots}-shot"
+        from core.methods.srn_mesh import mesh_from_points, oriented_points
+
         views: dict[str, np.ndarray] = {}
+        clouds: list[tuple[np.ndarray, np.ndarray]] = []
         with eval_mode(model):
             for i in shown:
                 v = load_view(instance, i, None)
-                rgb, _ = render_rays(model, z, v.origins, v.directions, options.chunk)
+                rgb, t = render_rays(model, z, v.origins, v.directions, options.chunk)
                 views[f"{i:06d}"] = rgb.reshape(v.height, v.width, 3)
+                clouds.append(oriented_points(v.origins, v.directions, t, rgb, v.width, v.height))
+        # The mesh: every rendered view's depth back-projected, Poisson-surfaced (DPSR).
+        pts = np.concatenate([c[0] for c in clouds])
+        nrm = np.concatenate([c[1] for c in clouds])
+        mesh = mesh_from_points(pts, nrm, options.mesh_resolution)
         from core.methods.srn_render import render_camera, step_strip, turntable_poses
 
         loc, scale = instance.frame()
@@ -329,9 +338,15 @@ class SRNSpec(MethodSpec):
                 frame = render_camera(model, z, first.K, c2w, first.width, first.height, loc, scale)
                 views[f"turntable_{k:03d}"] = frame["rgb"]
         return Reconstruction(
-            mesh=None,
+            mesh=mesh,
             views=views,
-            extras={"srn_mode": mode, "views": len(shown), "turntable": options.turntable},
+            extras={
+                "srn_mode": mode,
+                "views": len(shown),
+                "turntable": options.turntable,
+                "mesh_points": len(pts),
+                "mesh_from": "rendered depth -> oriented points -> DPSR",
+            },
         )
 
     def snapshot(

@@ -135,6 +135,9 @@ def test_class_mode_trains_renders_and_fits_unseen_instances(
     # Two-shot: views 0 and 1 fit the latent; only the other four are rendered and scored.
     assert rendered(unseen) == [f"view_{i:06d}" for i in range(2, 6)]
     assert 0 < unseen["metrics"]["psnr"] < 60 and unseen["metrics"]["views_scored"] == 4
+    # A mesh from the rendered depth (DPSR), scored with the mesh metrics beside PSNR/SSIM.
+    assert seen["files"]["mesh"] == "mesh.ply" and "chamfer_l1" in seen["metrics"]
+    assert seen["reconstruction"]["mesh_from"].startswith("rendered depth")
     ev = tmp_path / "eval"
     assert main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(ev), *opts]) == 0
     metrics = json.loads((ev / "metrics.json").read_text())
