@@ -357,11 +357,11 @@ def test_checkpoint_of_another_method_or_version(
 ) -> None:
     run = tmp_path / "run"
     doc = torch.load(trained / LAST, weights_only=True)
-    save_checkpoint(run / LAST, {**doc, "method": "srn"})
+    save_checkpoint(run / LAST, {**doc, "method": "ngp"})
     before = sorted(p.name for p in run.iterdir())
     assert _train(synthetic_dataset, run, tiny_onet_flags, "--resume") == 1
     line = _error_line(capsys)
-    assert str(run / LAST) in line and "method 'srn', not 'onet'" in line
+    assert str(run / LAST) in line and "method 'ngp', not 'onet'" in line
     assert sorted(p.name for p in run.iterdir()) == before
     assert (
         main(
@@ -379,7 +379,7 @@ def test_checkpoint_of_another_method_or_version(
         )
         == 1
     )
-    assert "method 'srn', not 'onet'" in _error_line(capsys)
+    assert "method 'ngp', not 'onet'" in _error_line(capsys)
     torch.save({**doc, "format_version": 7}, tmp_path / "future.pt")
     assert (
         main(["eval", "--checkpoint", str(tmp_path / "future.pt"), "--out", str(tmp_path / "eval")])
@@ -403,7 +403,7 @@ def test_checkpoint_of_another_method_or_version(
         )
         == 1
     )
-    assert "unknown method 'srn'" in _error_line(capsys)
+    assert "unknown method 'ngp'" in _error_line(capsys)
 
 
 def test_bad_options(trained: Path, tmp_path: Path, capsys) -> None:
