@@ -181,7 +181,8 @@ def dpsr_reference(
     n = np.arange(res)
     kk = np.where(n < (res + 1) // 2, n, n - res)  # integer frequencies, numpy's fftfreq order
     dft = np.exp(-2j * np.pi * np.outer(kk, n) / res)  # forward, rows: frequency
-    spec = np.einsum("ai,bj,ck,dijk->dabc", dft, dft, dft, v)
+    # optimize=True contracts one axis at a time (r^4 work); unoptimised einsum loops r^7 times.
+    spec = np.einsum("ai,bj,ck,dijk->dabc", dft, dft, dft, v, optimize=True)
     kx, ky, kz = np.meshgrid(kk, kk, kk, indexing="ij")
     w = 2 * np.pi * np.stack([kx, ky, kz])
     wd = np.where(np.abs(np.stack([kx, ky, kz])) == res / 2, 0.0, w)  # no Nyquist derivative
@@ -193,7 +194,7 @@ def dpsr_reference(
     phi = div / lap
     phi[0, 0, 0] = 0
     inv = np.conj(dft) / res
-    chi = np.einsum("ai,bj,ck,abc->ijk", inv, inv, inv, phi).real
+    chi = np.einsum("ai,bj,ck,abc->ijk", inv, inv, inv, phi, optimize=True).real
     # shift and scale, with the same trilinear periodic interpolation written as a loop
     vals = []
     for p in np.asarray(points, np.float64):
