@@ -84,7 +84,7 @@ MODELS: dict[str, dict[str, Any]] = {
         # whose 3D U-Net is 4x slower per step here); DPSR at 128^3 with sigma 2 as published.
         "train": [
             "-m", "core", "train", "sap-learned", "--dataset", "out/train-objects",
-            "--out", "out/models/sap-objects", "--iterations", "350",
+            "--out", "out/models/sap-objects", "--iterations", "150",
             "--validate-every", "50", "--checkpoint-every", "25", "--threads", "2",
             "--batch-size", "8", "--lr", "5e-4", "--val-points", "20000", "--seed", "0",
             "--model.features", "triplane", "--model.plane-resolution", "64",
