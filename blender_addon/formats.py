@@ -448,6 +448,22 @@ def read_bundle_spec(
     if not views:
         return spec
     roots = [bundle.root]
+    rendered = {
+        int(name): path
+        for name, path in bundle.view_images().items()
+        if name.isdigit() and int(name) < len(views)
+    }
+    if want_images and rendered:
+        # An image method's bundle (SRN): its rendered views go on their cameras; views it did
+        # not render (a few-shot fit's inputs) keep no image.
+        views = [
+            dataclasses.replace(
+                v, rgb=str(rendered[i].relative_to(bundle.root)) if i in rendered else None
+            )
+            for i, v in enumerate(views)
+        ]
+        spec.views = views_from_dataset_views(views, roots, cams_path, want_images, "view_")
+        return spec
     source_root = _source_instance_root(bundle) if want_images else None
     if want_images and all(v.rgb is None for v in views):
         rels = _source_instance_images(source_root, len(views))

@@ -337,6 +337,35 @@ def test_bundle_images_come_from_the_source_instance(addon, helpers, tmp_path: P
         )
 
 
+def test_an_image_methods_bundle_shows_its_rendered_views_on_their_cameras(
+    addon, helpers, tmp_path: Path
+) -> None:
+    """Issue 12: an SRN bundle's rendered views (views/000001.png, ...) are the images on their
+    cameras; a view it did not render (a few-shot fit's input, view 0) keeps none."""
+    from datagen.bundle import bundle_json, write_bundle_json
+
+    views = helpers.random_views(np.random.default_rng(21), 3, 20, 16)
+    root = helpers.make_bundle(tmp_path / "srn", views, method="srn")
+    files = json.loads((root / "bundle.json").read_text())["files"]
+    for i in (1, 2):
+        helpers.write_png(root / "views" / f"{i:06d}.png", 20, 16)
+        files[f"view_{i:06d}"] = f"views/{i:06d}.png"
+    helpers.write_png(root / "views" / "marcher_steps.png", 40, 16)  # not a view: ignored
+    files["view_marcher_steps"] = "views/marcher_steps.png"
+    write_bundle_json(
+        root,
+        bundle_json(method="srn", files=files, source={"instance": "chair/000000"}, config={},
+                    metrics={}, versions={}, seed=0),
+    )  # fmt: skip
+    assert bpy.ops.ns.import_bundle(filepath=str(root), images="BACKGROUND") == {"FINISHED"}
+    cams = cams_of(bpy.context.scene.collection.children[0])
+    assert len(cams) == 3
+    assert len(cams[0].data.background_images) == 0
+    for i in (1, 2):
+        image = cams[i].data.background_images[0].image
+        assert Path(image.filepath).resolve() == (root / "views" / f"{i:06d}.png").resolve()
+
+
 def test_empty_reconstruction_imports_the_cameras_with_a_warning(
     addon, helpers, tmp_path: Path
 ) -> None:

@@ -62,12 +62,13 @@ def _replace(argv: list[str], flag: str, value: str) -> list[str]:
     return [*argv[: i + 1], value, *argv[i + 2 :]]
 
 
+@pytest.mark.parametrize("name", available_models())
 def test_the_cards_command_retrains_the_same_configuration(
-    synthetic_dataset: Path, tmp_path: Path
+    name: str, synthetic_dataset: Path, tmp_path: Path
 ) -> None:
-    """Issue 10: rerun the card's training command for two iterations (on a small dataset, into a
-    fresh folder) and its checkpoint holds the shipped model's configuration."""
-    card = read_card(SHIPPED)
+    """Issues 10, 11: rerun each card's training command for two iterations (on a small dataset,
+    into a fresh folder) and its checkpoint holds the shipped model's configuration."""
+    card = read_card(name)
     argv = card["commands"]["train"][3:]  # after ".venv/bin/python -m core"
     argv = _replace(argv, "--dataset", str(synthetic_dataset))
     argv = _replace(argv, "--out", str(tmp_path / "run"))
