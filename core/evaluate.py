@@ -282,8 +282,16 @@ MESH_COLUMNS = (
     ("fscore@0.02", "F@2%"),
 )
 IMAGE_COLUMNS = (("psnr", "PSNR (dB)"), ("ssim", "SSIM"))
+#: Image baselines a method may score beside its renders (SRN: the paper's table), shown when
+#: the evaluation has them.
+BASELINE_COLUMNS = (
+    ("psnr_mean_colour", "PSNR mean colour"),
+    ("ssim_mean_colour", "SSIM mean colour"),
+    ("psnr_nearest_view", "PSNR nearest view"),
+    ("ssim_nearest_view", "SSIM nearest view"),
+)
 #: Metrics of rendered images (averaged over every instance, empty mesh or not).
-IMAGE_KEYS = ("psnr", "ssim", "views_scored")
+IMAGE_KEYS = ("psnr", "ssim", "views_scored", *(k for k, _ in BASELINE_COLUMNS))
 
 
 def eval_columns(produces: Sequence[str]) -> tuple[tuple[str, str], ...]:
@@ -380,6 +388,7 @@ def metrics_markdown(doc: dict[str, Any]) -> str:
         return "n/a" if v is None else f"{v:.4f}"
 
     columns = eval_columns(doc.get("produces", ("mesh",)))
+    columns += tuple(c for c in BASELINE_COLUMNS if c[0] in doc.get("mean", {}))
     head = "| instance | " + " | ".join(t for _, t in columns) + " |"
     rule = "|---|" + "---:|" * len(columns)
     rows = [

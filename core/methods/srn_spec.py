@@ -294,7 +294,9 @@ class SRNSpec(MethodSpec):
         n = len(instance.views())
         if instance.id in ids:
             z = model.latent(torch.tensor([ids.index(instance.id)], device=device))
-            shown, mode = list(range(n)), "training instance"
+            known, held = split_views(n, config.data.holdout)
+            # Novel views of a training instance: its held-out views (all, without a holdout).
+            shown, mode = (held or list(range(n))), "training instance"
         elif config.model.single_scene:
             raise RegistryError(
                 f"{instance.id}: a single-scene SRN renders only its own scene ({ids[0] if ids else '?'})"
@@ -307,6 +309,7 @@ class SRNSpec(MethodSpec):
                 )
             fit = [load_view(instance, i, config.data.resolution) for i in range(options.shots)]
             z = fit_latent(model, fit, options, device)
+            known = list(range(options.shots))
             shown, mode = list(range(options.shots, n)), f"{options.shots}-shot"
         from core.methods.srn_mesh import mesh_from_points, oriented_points
 
@@ -345,9 +348,44 @@ class SRNSpec(MethodSpec):
                 "views": len(shown),
                 "turntable": options.turntable,
                 "mesh_points": len(pts),
+                "known_views": known,
                 "mesh_from": "rendered depth -> oriented points -> DPSR",
             },
         )
+
+    def evaluate(
+        self, instance: Instance, reconstruction: Reconstruction, n_samples: int = 100_000
+    ) -> dict[str, Any]:
+        """PSNR/SSIM of the rendered views and the mesh metrics, and the paper's two baselines on
+        the same views: the mean colour of the known views (the few-shot inputs, or a training
+        instance's training views) as a constant image, and the known view whose camera centre is
+        nearest in direction from the object."""
+        from core.metrics import psnr, ssim
+
+        out = super().evaluate(instance, reconstruction, n_samples)
+        known = reconstruction.extras.get("known_views") or []
+        scored = [int(k) for k in reconstruction.views if k.isdigit()]
+        if not known or not scored:
+            return out
+        views = instance.views()
+        loc, _ = instance.frame()
+        images = {i: composite(instance.load_rgba(i)) for i in set(known) | set(scored)}
+        mean_colour = np.mean([images[i].reshape(-1, 3).mean(0) for i in known], axis=0)
+
+        def direction(i: int) -> np.ndarray:
+            d = views[i].c2w[:3, 3] - loc
+            return d / np.linalg.norm(d)
+
+        rows = []
+        for i in scored:
+            gt = images[i]
+            nearest = max(known, key=lambda k: float(direction(k) @ direction(i)))
+            flat = np.broadcast_to(mean_colour.astype(gt.dtype), gt.shape)
+            near_img = images[nearest] if images[nearest].shape == gt.shape else flat
+            rows.append((psnr(flat, gt), ssim(flat, gt), psnr(near_img, gt), ssim(near_img, gt)))
+        keys = ("psnr_mean_colour", "ssim_mean_colour", "psnr_nearest_view", "ssim_nearest_view")
+        out.update({k: float(np.mean([r[j] for r in rows])) for j, k in enumerate(keys)})
+        return out
 
     def snapshot(
         self,

@@ -131,7 +131,8 @@ def test_class_mode_trains_renders_and_fits_unseen_instances(
     def rendered(doc):
         return sorted(f for f in doc["files"] if f.startswith("view_0"))
 
-    assert len(rendered(seen)) == 6
+    # Novel views of a training instance: its held-out views (every third: 2 and 5).
+    assert rendered(seen) == ["view_000002", "view_000005"]
     # Two-shot: views 0 and 1 fit the latent; only the other four are rendered and scored.
     assert rendered(unseen) == [f"view_{i:06d}" for i in range(2, 6)]
     assert 0 < unseen["metrics"]["psnr"] < 60 and unseen["metrics"]["views_scored"] == 4
@@ -142,6 +143,10 @@ def test_class_mode_trains_renders_and_fits_unseen_instances(
     assert main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(ev), *opts]) == 0
     metrics = json.loads((ev / "metrics.json").read_text())
     assert metrics["method"] == "srn" and "psnr" in metrics["mean"]
+    # The paper's baselines on the same views, in the same table.
+    for key in ("psnr_mean_colour", "ssim_mean_colour", "psnr_nearest_view", "ssim_nearest_view"):
+        assert np.isfinite(metrics["mean"][key]), key
+    assert "PSNR nearest view" in (ev / "metrics.md").read_text()
 
 
 def test_single_scene_mode_learns_its_scene(make_dataset, synth, tmp_path: Path) -> None:
