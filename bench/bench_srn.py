@@ -1,0 +1,142 @@
+"""Bench: SRN on the CPU (issue 12's figures).
+
+1. Training steps per second at 64^2 and 128^2 pixels per view (rays per item = the full view),
+   for the published network sizes and the CPU-sized ones, batch 4, same run.
+2. Rendering one 128^2 view (16,384 rays), published and CPU sizes.
+3. Single-scene mode on one instance of a dataset: held-out PSNR at 64^2 after each CPU budget
+   (the floor: 25 dB within 20 minutes on 2 cores), through ``python -m core train srn``.
+
+    .venv/bin/python bench/bench_srn.py [DATASET] [--instance ID] [--budgets 300 1200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from core.methods.srn import SRN, SRNConfig, SRNModelConfig  # noqa: E402
+from datagen.provenance import versions  # noqa: E402
+
+SIZES = {
+    "published": SRNModelConfig(n_latents=4),
+    "CPU-sized": SRNModelConfig(
+        latent_dim=64, phi_hidden=64, hyper_hidden=64, generator_hidden=64, n_latents=4
+    ),
+}
+CPU_FLAGS = [
+    "--model.latent-dim", "64", "--model.phi-hidden", "64", "--model.hyper-hidden", "64",
+    "--model.generator-hidden", "64",
+]  # fmt: skip
+
+
+def step_rate(m: SRNModelConfig, pixels: int, batch: int = 4, steps: int = 3) -> float:
+    torch.manual_seed(0)
+    model = SRN(SRNConfig(model=m))
+    opt = torch.optim.Adam(model.parameters(), 5e-5)
+    o = torch.zeros(batch, pixels, 3)
+    o[..., 2] = -1.5
+    d = torch.nn.functional.normalize(
+        torch.randn(batch, pixels, 3) * 0.2 + torch.tensor([0, 0, 1.0]), dim=-1
+    )
+    batch_ = {
+        "idx": torch.arange(batch),
+        "origins": o,
+        "directions": d,
+        "rgb": torch.zeros(batch, pixels, 3),
+    }
+    best = float("inf")
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        loss, _ = model.loss(batch_)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        best = min(best, time.perf_counter() - t0)
+    return 1.0 / best
+
+
+@torch.no_grad()
+def render_seconds(m: SRNModelConfig, pixels: int = 128 * 128) -> float:
+    model = SRN(SRNConfig(model=m)).eval()
+    o = torch.zeros(1, pixels, 3)
+    o[..., 2] = -1.5
+    d = torch.nn.functional.normalize(
+        torch.randn(1, pixels, 3) * 0.2 + torch.tensor([0, 0, 1.0]), dim=-1
+    )
+    t0 = time.perf_counter()
+    model.render(model.latent(torch.tensor([0])), o, d)
+    return time.perf_counter() - t0
+
+
+def single_scene(dataset: str, instance: str | None, budgets: list[float]) -> None:
+    from core.cli import main as core_main
+    from datagen.dataset import Dataset
+
+    src = Dataset(dataset)
+    iid = instance or src.split("train")[0]
+    with tempfile.TemporaryDirectory(prefix="ns-bench-srn-") as tmp:
+        one = Path(tmp) / "one"
+        _one_instance_dataset(src, iid, one)
+        print(f"\n## Single scene ({iid}, held-out views at 64^2, CPU-sized network)\n")
+        print("| CPU budget (s) | iterations | best held-out PSNR (dB) |\n|---:|---:|---:|")
+        for budget in budgets:
+            out = Path(tmp) / f"run-{int(budget)}"
+            argv = [
+                "train", "srn", "--dataset", str(one), "--out", str(out), "--model.single-scene",
+                "--iterations", "1000000", "--max-seconds", str(budget), "--validate-every", "100",
+                "--lr", "1e-4", "--no-progress-bar", "--threads", "2", *CPU_FLAGS,
+            ]  # fmt: skip
+            core_main(argv)
+            log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+            psnrs = [r["val_psnr"] for r in log if "val_psnr" in r]
+            its = max(r["iteration"] for r in log)
+            print(f"| {budget:.0f} | {its} | {max(psnrs) if psnrs else float('nan'):.2f} |")
+
+
+def _one_instance_dataset(src, iid: str, root: Path) -> None:
+    """A dataset of one instance of ``src`` (its files copied), split train."""
+    import shutil
+
+    from datagen import dataset as ds
+
+    shutil.copytree(src.root / iid, root / iid)
+    manifest = dict(src.manifest)
+    manifest["instances"] = {iid: src.manifest["instances"][iid]}
+    manifest["classes"] = [iid.split("/")[0]]
+    ds.atomic_write_json(root / ds.MANIFEST, manifest)
+    ds.write_splits(root, {"train": [iid], "val": [], "test": []})
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("dataset", nargs="?", default=str(ROOT / "out" / "demo" / "dataset"))
+    p.add_argument("--instance")
+    p.add_argument("--budgets", type=float, nargs="*", default=[300.0, 1200.0])
+    args = p.parse_args(argv)
+    torch.set_num_threads(2)
+    print(f"# bench_srn: torch threads {torch.get_num_threads()}; versions {versions()}\n")
+    print(
+        "| network | train it/s, 64^2 rays x 4 | train it/s, 128^2 rays x 4 | render 128^2 view (s) |"
+    )
+    print("|---|---:|---:|---:|")
+    for name, m in SIZES.items():
+        r64, r128 = step_rate(m, 64 * 64), step_rate(m, 128 * 128, steps=2)
+        print(f"| {name} | {r64:.3f} | {r128:.3f} | {render_seconds(m):.2f} |")
+    if args.budgets and Path(args.dataset).is_dir():
+        single_scene(args.dataset, args.instance, args.budgets)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
