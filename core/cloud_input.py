@@ -66,6 +66,8 @@ def _read_npz(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def _read_xyz(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    if path.stat().st_size == 0 or not path.read_bytes().strip():
+        raise DatasetError(path, "holds no points (the file is empty)")
     try:
         table = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except Exception as e:
@@ -80,7 +82,10 @@ def _read_xyz(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     """``(points (N, 3) float64, normals (N, 3) or None)`` of a cloud file; :class:`DatasetError`
     naming the file when it is missing, unreadable, not (N, 3), not finite, has fewer than
-    :data:`MIN_POINTS` points, or all its points in one place."""
+    :data:`MIN_POINTS` points, or all its points in one place, on a line or on a plane. Normals
+    of zero length are kept as "no normal" (zero) rows; a cloud anywhere and of any size is
+    normalised into its own canonical frame (bounding box centred, longest side 1) and the
+    result goes back to the file's frame."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
@@ -98,12 +103,27 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise DatasetError(path, f"has {len(points)} points; at least {MIN_POINTS} are needed")
     if not np.ptp(points, axis=0).max() > 0:
         raise DatasetError(path, "every point lies in one place (nothing to surface)")
+    flat = _flatness(points)
+    if flat is not None:
+        raise DatasetError(path, f"every point lies on one {flat}: no volume to surface")
     if normals is not None:
         if normals.shape != points.shape:
             raise DatasetError(path, f"normals {normals.shape} do not match points {points.shape}")
         if not np.isfinite(normals).all():
             raise DatasetError(path, "normals contain NaN or infinite values")
     return points, normals
+
+
+def _flatness(points: np.ndarray, tol: float = 1e-6) -> str | None:
+    """ "line" or "plane" when the cloud's spread across its thinnest directions is below ``tol``
+    of its largest (singular values of the centred points), else None."""
+    sample = points[:: max(1, len(points) // 20_000)]
+    s = np.linalg.svd(sample - sample.mean(0), compute_uv=False)
+    if s[1] <= tol * s[0]:
+        return "line"
+    if s[2] <= tol * s[0]:
+        return "plane"
+    return None
 
 
 def _sha256(path: Path) -> str:

@@ -88,6 +88,13 @@ def test_every_format_reads_back_the_same_cloud(tmp_path: Path) -> None:
             "do not match",
         ),
         ("scale0.npz", lambda p: np.savez(p, points=_box(40)[0], scale=0.0), "scale"),
+        ("empty.xyz", lambda p: p.write_text(""), "holds no points"),
+        ("line.xyz", lambda p: np.savetxt(p, np.outer(np.linspace(0, 1, 50), [1, 2, 3])), "line"),
+        (
+            "plane.xyz",
+            lambda p: np.savetxt(p, np.c_[np.random.default_rng(0).random((50, 2)), np.zeros(50)]),
+            "plane",
+        ),
     ],
 )
 def test_a_bad_cloud_file_is_named_with_its_problem(
