@@ -41,7 +41,7 @@ import numpy as np
 from ..datagen import conventions as cv
 from ..datagen import dataset as ds
 from ..datagen.blender.camera import set_camera_K_c2w
-from ..datagen.surface import face_areas, sample_surface
+from ..datagen.surface import face_areas, flat_extent, sample_surface
 from ..datagen.writers import InstanceWriter, add_to_manifest, new_instance, point_cloud_instance
 from .formats import InputError
 from .jobs import Progress
@@ -347,8 +347,11 @@ def render_selection_steps(
                 f"the selection is a point cloud ({len(points)} vertices, no faces): there is "
                 "nothing to render; 'Surface with SAP' takes it as it is (0 views)",
             )
-        if not np.ptp(points, axis=0).max() > 0:
-            raise InputError(out, "the selected vertices all lie in one point")
+        flat = flat_extent(points)
+        if flat is not None:
+            raise InputError(
+                out, f"the selected vertices all lie on one {flat}: no volume to surface"
+            )
         return _cloud_steps(out, objects, settings, instance_id, points, normals)
     if not face_areas(verts, faces).sum() > 0:
         raise InputError(out, "the selected objects' faces have no area (nothing to sample or see)")

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from datagen.dataset import Dataset, DatasetError
+from datagen.surface import flat_extent
 
 FORMATS = (".ply", ".npz", ".xyz", ".txt")
 #: The id of the one instance of a cloud's dataset.
@@ -103,7 +104,7 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise DatasetError(path, f"has {len(points)} points; at least {MIN_POINTS} are needed")
     if not np.ptp(points, axis=0).max() > 0:
         raise DatasetError(path, "every point lies in one place (nothing to surface)")
-    flat = _flatness(points)
+    flat = flat_extent(points)
     if flat is not None:
         raise DatasetError(path, f"every point lies on one {flat}: no volume to surface")
     if normals is not None:
@@ -112,18 +113,6 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         if not np.isfinite(normals).all():
             raise DatasetError(path, "normals contain NaN or infinite values")
     return points, normals
-
-
-def _flatness(points: np.ndarray, tol: float = 1e-6) -> str | None:
-    """ "line" or "plane" when the cloud's spread across its thinnest directions is below ``tol``
-    of its largest (singular values of the centred points), else None."""
-    sample = points[:: max(1, len(points) // 20_000)]
-    s = np.linalg.svd(sample - sample.mean(0), compute_uv=False)
-    if s[1] <= tol * s[0]:
-        return "line"
-    if s[2] <= tol * s[0]:
-        return "plane"
-    return None
 
 
 def _sha256(path: Path) -> str:

@@ -88,3 +88,20 @@ def sample_surface(
 
 
 __all__ = ["face_areas", "face_crosses", "face_normals", "sample_surface"]
+
+
+def flat_extent(points: np.ndarray, tol: float = 1e-6) -> str | None:
+    """ "point", "line" or "plane" when a cloud (N, 3) spans no volume: its spread across its
+    thinnest directions (singular values of the centred points, from up to 20,000 of them) is
+    below ``tol`` of its largest; None otherwise. A closed surface of such a cloud is degenerate,
+    so the point-cloud readers refuse it (``core.cloud_input``, the add-on's vertex clouds)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    sample = pts[:: max(1, len(pts) // 20_000)]
+    s = np.linalg.svd(sample - sample.mean(0), compute_uv=False)
+    if len(s) < 3 or not s[0] > 0:
+        return "point"
+    if s[1] <= tol * s[0]:
+        return "line"
+    if s[2] <= tol * s[0]:
+        return "plane"
+    return None

@@ -581,6 +581,22 @@ def test_surface_a_vertices_only_object_with_sap(
     assert list(scratch.iterdir()) == []
 
 
+def test_a_flat_vertex_cloud_is_refused_before_anything_runs(
+    addon, real_core, helpers, scratch: Path, tmp_path: Path
+) -> None:
+    scan = _vertex_cloud(False)
+    for v in scan.data.vertices:  # squash it onto the plane z = 0
+        v.co.z = 0.0
+    before = helpers.scene_fingerprint()
+    with pytest.raises(RuntimeError, match="all lie on one plane"):
+        bpy.ops.ns.reconstruct(
+            method="sap", source="SELECTION", selection_views=0, out=str(tmp_path / "b"),
+            device="cpu", mode="WAIT", timeout=60,
+        )  # fmt: skip
+    assert helpers.scene_fingerprint() == before
+    assert list(scratch.iterdir()) == [] and not (tmp_path / "b").exists()
+
+
 def test_rendering_a_vertices_only_selection_says_why_not(addon, helpers, tmp_path: Path) -> None:
     _vertex_cloud(False)
     before = helpers.scene_fingerprint()
