@@ -92,6 +92,13 @@ MODELS: dict[str, dict[str, Any]] = {
         ],
         # Ground-truth indicator grids (DPSR of each shape's 100,000 surface samples) are kept here.
         "environment": {"NS_CACHE_DIR": "out/cache"},
+        "note": "Far from converged: 150 CPU iterations, validation IoU still rising (0.282, "
+        "0.292, 0.305 at 50, 100, 150). Its predicted points stay on the input, so Chamfer-L1 is "
+        "at ConvONet's level, but its normals are not learned yet (NC 0.67), so inside and "
+        "outside are often confused (IoU 0.32 against ConvONet's 0.66 after 800 iterations). "
+        "Training shared the two cores with other jobs, so the wall time is about twice a quiet "
+        "run's. Retrain with the same command and a larger --iterations (on a GPU) for a useful "
+        "model.",
     },
 }  # fmt: skip
 
@@ -166,6 +173,7 @@ def card(name: str) -> dict[str, Any]:
         "name": name,
         "method": doc["method"],
         "summary": m["summary"],
+        "note": m.get("note"),
         "commands": {
             "render": [PY, *m["render"]],
             "train": [PY, *m["train"]],
@@ -218,6 +226,18 @@ def _table(ev: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _extraction(c: dict[str, Any]) -> str:
+    """How the card's meshes were extracted, from the method config."""
+    mc = c["method_config"]
+    if "extraction" in mc:  # the occupancy methods
+        return f"threshold {mc['extraction']['threshold']}, MISE 32^3 with 2 refinements"
+    model = mc.get("model", {})
+    return (
+        f"the zero level of DPSR at {model.get('psr_resolution', '?')}^3 "
+        f"(sigma {model.get('psr_sigma', '?')}) by marching cubes"
+    )
+
+
 def card_markdown(c: dict[str, Any]) -> str:
     d = c["training_data"]
     mc = c["machine"]
@@ -252,11 +272,11 @@ def card_markdown(c: dict[str, Any]) -> str:
         f"- Versions: {', '.join(f'{k} {v}' for k, v in sorted(c['versions'].items()))}.",
         f"- File: `{MODEL_FILE}`, {c['size_bytes'] / 1e6:.1f} MB (weights only).",
         "",
+        *([f"**Note.** {c['note']}", ""] if c.get("note") else []),
         "## Evaluation on held-out instances",
         "",
-        "Canonical object frame (longest side 1), threshold "
-        f"{c['method_config']['extraction']['threshold']}, MISE 32^3 with 2 refinements, 3,000 "
-        "noisy input points (sigma 0.005); Chamfer-L1 = (accuracy + completeness) / 2, not x10.",
+        "Canonical object frame (longest side 1), " + _extraction(c) + ", 3,000 noisy input "
+        "points (sigma 0.005); Chamfer-L1 = (accuracy + completeness) / 2, not x10.",
         "",
         f"Training dataset's test split (seed {d['seed']}, instances training never saw):",
         "",

@@ -29,9 +29,12 @@ run "Blender side, bpy 4.5" .venv/bin/python -m pytest -q tests/datagen tests/ad
 bpy_datagen=(tests/datagen/test_blender_camera.py tests/datagen/test_cli.py
              tests/datagen/test_leftovers.py tests/datagen/test_pipeline.py
              tests/datagen/test_render.py)
+# The whole render -> train -> reconstruct -> import pipeline (test_real_pipeline) runs once, on
+# bpy 4.5: with bpy 5.0 its parts run in the datagen tests above and the add-on's operator tests.
 # The bpy 5.0 venv has no torch; add-on tests that launch `python -m core` use the main venv's.
 NS_TORCH_PYTHON="$root/.venv/bin/python" \
-  run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q "${bpy_datagen[@]}" tests/addon "$@"
+  run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q "${bpy_datagen[@]}" tests/addon \
+  --deselect tests/addon/test_real_pipeline.py::test_render_train_reconstruct_import "$@"
 run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
 run "ruff" .venv/bin/ruff check .
 run "ruff format" .venv/bin/ruff format --check .
