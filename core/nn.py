@@ -145,3 +145,18 @@ def eval_mode(module: nn.Module) -> Iterator[None]:
         yield
     finally:
         module.train(was_training)
+
+
+@contextmanager
+def deterministic_algorithms() -> Iterator[None]:
+    """``torch.use_deterministic_algorithms(True)`` inside the block, the previous setting after.
+
+    With more than one CPU thread, the backward pass of advanced indexing (an accumulating
+    ``index_put_``) adds in thread order, so two runs of SAP's fit differed in the fourth digit;
+    the deterministic kernels make the same seed give the same mesh."""
+    was = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(was)

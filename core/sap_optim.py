@@ -119,8 +119,19 @@ def reconstruct_cloud(
     """Fit SAP to a canonical point cloud (M, 3); returns the canonical mesh and stats (final
     Chamfer in canonical units, steps, seconds, watertight, is_volume).
 
-    progress(step, total, loss) is called after every step (for tqdm or the add-on)."""
-    cfg = config or SAPOptimConfig()
+    progress(step, total, loss) is called after every step (for tqdm or the add-on). Same seed,
+    same mesh: the fit runs with torch's deterministic algorithms (:func:`core.nn.deterministic_algorithms`)."""
+    from core.nn import deterministic_algorithms
+
+    with deterministic_algorithms():
+        return _reconstruct_cloud(points, config or SAPOptimConfig(), progress)
+
+
+def _reconstruct_cloud(
+    points: np.ndarray,
+    cfg: SAPOptimConfig,
+    progress: Callable[[int, int, float], None] | None,
+) -> SAPResult:
     gen = torch.Generator().manual_seed(cfg.seed)
     target_all = torch.as_tensor(np.asarray(points, np.float32))
     if len(target_all) > cfg.n_target:

@@ -61,7 +61,7 @@ step "7/9 Shape As Points on the same test split from 3,000 noisy points: bundle
 # cloud by the Chamfer distance through the differentiable Poisson solver; grids 32 and 64 here
 # (the CPU-sized schedule; the default adds 60 steps at 128^3, see docs/BENCHMARKS.md).
 $py -m core eval --method sap --dataset "$out/dataset" --split test --out "$out/sap" --bundles \
-  --threads 2 -o grids=32,64 -o steps=100,50
+  --threads 2 -o grids=32,64 -o steps=100,100
 step "8/9 import into Blender: scene.blend and scene.png (ConvONet's reconstructions)"
 mapfile -t bundles < <(find "$out/convonet/bundles" -name bundle.json -printf '%h\n' | sort)
 $py blender_addon/cli.py export-scene "${bundles[@]}" --blend "$out/scene.blend" --png "$out/scene.png"

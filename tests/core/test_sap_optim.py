@@ -106,3 +106,20 @@ def test_reconstruct_and_eval_with_method_sap_through_the_cli(
     assert "needs a trained model" in capsys.readouterr().err
     assert main(["reconstruct", *argv[:6], "-o", "grids=24,48", "--out", str(tmp_path / "y")]) == 1
     assert "differ in length" in capsys.readouterr().err
+
+
+def test_same_seed_same_mesh_on_two_threads() -> None:
+    """With two CPU threads, the accumulating backward pass of indexing adds in thread order
+    unless torch's deterministic kernels are on; the fit turns them on (and restores the
+    setting), so two fits give the same mesh bit for bit."""
+    cloud = _box_cloud(3000, 0.01, 5)  # sizes at which the threaded kernels split the work
+    cfg = SAPOptimConfig(grids=(32, 48), steps=(20, 10), seed=1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        a, b = reconstruct_cloud(cloud, cfg), reconstruct_cloud(cloud, cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert not torch.are_deterministic_algorithms_enabled()
+    np.testing.assert_array_equal(a.mesh.vertices, b.mesh.vertices)
+    np.testing.assert_array_equal(a.mesh.faces, b.mesh.faces)
