@@ -135,9 +135,9 @@ def safe_name(name: str) -> str:
 # Blender pieces
 
 
-def selection_triangles(objects: list[Any], depsgraph: Any) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame vertices and triangles of the objects' evaluated meshes (modifiers applied)."""
-    all_v, all_f, base = [], [], 0
+def _evaluated_meshes(objects: list[Any], depsgraph: Any) -> Iterator[tuple[Any, np.ndarray]]:
+    """(evaluated mesh, 4x4 matrix_world) of each object that has one (modifiers applied),
+    its temporary mesh cleared when the caller moves on."""
     for obj in objects:
         ev = obj.evaluated_get(depsgraph)
         try:
@@ -147,21 +147,30 @@ def selection_triangles(objects: list[Any], depsgraph: Any) -> tuple[np.ndarray,
         if mesh is None:
             continue
         try:
-            mesh.calc_loop_triangles()
-            nv, nt = len(mesh.vertices), len(mesh.loop_triangles)
-            if nv == 0 or nt == 0:
-                continue
-            v = np.empty(nv * 3, dtype=np.float64)
-            mesh.vertices.foreach_get("co", v)
-            t = np.empty(nt * 3, dtype=np.int64)
-            mesh.loop_triangles.foreach_get("vertices", t)
-            M = np.array(ev.matrix_world)
-            v = v.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
-            all_v.append(v)
-            all_f.append(t.reshape(-1, 3) + base)
-            base += nv
+            yield mesh, np.array(ev.matrix_world)
         finally:
             ev.to_mesh_clear()
+
+
+def _world_vertices(mesh: Any, M: np.ndarray) -> np.ndarray:
+    v = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", v)
+    return v.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+
+
+def selection_triangles(objects: list[Any], depsgraph: Any) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame vertices and triangles of the objects' evaluated meshes (modifiers applied)."""
+    all_v, all_f, base = [], [], 0
+    for mesh, M in _evaluated_meshes(objects, depsgraph):
+        mesh.calc_loop_triangles()
+        nv, nt = len(mesh.vertices), len(mesh.loop_triangles)
+        if nv == 0 or nt == 0:
+            continue
+        t = np.empty(nt * 3, dtype=np.int64)
+        mesh.loop_triangles.foreach_get("vertices", t)
+        all_v.append(_world_vertices(mesh, M))
+        all_f.append(t.reshape(-1, 3) + base)
+        base += nv
     if not all_v:
         return np.zeros((0, 3)), np.zeros((0, 3), int)
     return np.vstack(all_v), np.vstack(all_f)
@@ -178,41 +187,28 @@ def selection_vertices(objects: list[Any], depsgraph: Any) -> tuple[np.ndarray, 
     cloud of a selection without faces (a scan, an imported .ply of points)."""
     all_v: list[np.ndarray] = []
     all_n: list[np.ndarray | None] = []
-    for obj in objects:
-        ev = obj.evaluated_get(depsgraph)
-        try:
-            mesh = ev.to_mesh()
-        except RuntimeError:
+    for mesh, M in _evaluated_meshes(objects, depsgraph):
+        nv = len(mesh.vertices)
+        if nv == 0:
             continue
-        if mesh is None:
-            continue
-        try:
-            nv = len(mesh.vertices)
-            if nv == 0:
-                continue
-            v = np.empty(nv * 3, dtype=np.float64)
-            mesh.vertices.foreach_get("co", v)
-            M = np.array(ev.matrix_world)
-            all_v.append(v.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3])
-            attr = next(
-                (
-                    a
-                    for a in mesh.attributes
-                    if a.name in NORMAL_ATTRIBUTES
-                    and a.domain == "POINT"
-                    and a.data_type == "FLOAT_VECTOR"
-                ),
-                None,
-            )
-            if attr is None:
-                all_n.append(None)
-            else:
-                n = np.empty(nv * 3, dtype=np.float64)
-                attr.data.foreach_get("vector", n)
-                # Normals transform with the inverse transpose (non-uniform scale).
-                all_n.append(n.reshape(-1, 3) @ np.linalg.inv(M[:3, :3]))
-        finally:
-            ev.to_mesh_clear()
+        all_v.append(_world_vertices(mesh, M))
+        attr = next(
+            (
+                a
+                for a in mesh.attributes
+                if a.name in NORMAL_ATTRIBUTES
+                and a.domain == "POINT"
+                and a.data_type == "FLOAT_VECTOR"
+            ),
+            None,
+        )
+        if attr is None:
+            all_n.append(None)
+        else:
+            n = np.empty(nv * 3, dtype=np.float64)
+            attr.data.foreach_get("vector", n)
+            # Normals transform with the inverse transpose (non-uniform scale).
+            all_n.append(n.reshape(-1, 3) @ np.linalg.inv(M[:3, :3]))
     if not all_v:
         return np.zeros((0, 3)), None
     normals = None if any(n is None for n in all_n) else np.vstack(all_n)  # type: ignore[arg-type]

@@ -572,11 +572,32 @@ def _load_for_inference(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    if args.input is not None:
-        return _reconstruct_cloud_file(args)
+    if args.input is None:
+        return _reconstruct(args)
+    # --input CLOUD: the file as a one-instance point-cloud dataset, one bundle at --out.
+    from core.cloud_input import INSTANCE_ID, cloud_dataset, source_record
+
+    if args.dataset is not None:
+        raise CLIError("reconstruct --input: give --input or --dataset, not both")
+    inp, out = Path(args.input), Path(args.out)
+    if out.resolve() == inp.resolve().parent or inp.resolve().is_relative_to(out.resolve()):
+        raise CLIError(f"{out}: the output folder holds the input {inp}; choose another")
+    with cloud_dataset(inp) as dataset:
+        args.dataset, args.instance = str(dataset.root), [INSTANCE_ID]
+        return _reconstruct(args, source=source_record(inp))
+
+
+def _reconstruct(args: argparse.Namespace, source: dict[str, Any] | None = None) -> int:
+    """Reconstruct --instance / --split of --dataset into bundles; ``source`` (a cloud file's
+    record) goes into each bundle's source, and then the method must read point clouds."""
     from core import evaluate
 
     trained, dataset, config, options = _load_for_inference(args)
+    if source is not None and "pointcloud" not in trained.spec.reconstruct_inputs:
+        raise CLIError(
+            f"reconstruct --input: {trained.spec.name} does not reconstruct from a point cloud "
+            f"(it reads {', '.join(trained.spec.reconstruct_inputs) or 'nothing'})"
+        )
     ids = args.instance if args.instance else dataset.split(args.split)
     instances = [dataset.instance(i) for i in ids]
     if not instances:
@@ -591,49 +612,13 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         targets,
         config,
         options,
-        with_metrics=not args.no_metrics,
+        with_metrics=not args.no_metrics,  # a point-cloud instance has none to compute
         n_samples=args.n_samples,
         preview_view=args.preview_view,
         progress=progress_printer(args.progress_lines),
         report=print,
+        source=source,
     )
-    return 0
-
-
-def _reconstruct_cloud_file(args: argparse.Namespace) -> int:
-    """``reconstruct --input CLOUD``: the file as a one-instance dataset, one bundle at --out."""
-    from core import evaluate
-    from core.cloud_input import cloud_dataset, source_record
-
-    if args.dataset is not None:
-        raise CLIError("reconstruct --input: give --input or --dataset, not both")
-    inp = Path(args.input)
-    with cloud_dataset(inp) as dataset:
-        args.dataset = str(dataset.root)
-        trained, dataset, config, options = _load_for_inference(args)
-        if "pointcloud" not in trained.spec.reconstruct_inputs:
-            raise CLIError(
-                f"reconstruct --input: {trained.spec.name} does not reconstruct from a point cloud "
-                f"(it reads {', '.join(trained.spec.reconstruct_inputs) or 'nothing'})"
-            )
-        instances = dataset.instances()
-        out = Path(args.out)
-        if out.resolve() == inp.resolve().parent or inp.resolve().is_relative_to(out.resolve()):
-            raise CLIError(f"{out}: the output folder holds the input {inp}; choose another")
-        targets = evaluate.bundle_targets(out, dataset, instances, single=True)
-        evaluate.prepare(trained, instances, config, options, None)
-        evaluate.reconstruct_instances(
-            trained,
-            dataset,
-            instances,
-            targets,
-            config,
-            options,
-            with_metrics=False,
-            progress=progress_printer(args.progress_lines),
-            report=print,
-            source=source_record(inp),
-        )
     return 0
 
 

@@ -46,19 +46,21 @@ DEMO_RENDER = [
     "--instances", "6", "--views", "16", "--seed", "0",
 ]  # fmt: skip
 
+#: The object models' training data: 200 seed-1 instances (instance seeds derive from (root
+#: seed, class, index), so none is one of the demo's seed-0 instances), one 64 px view each (training reads only points.npz, half of them near the
+#: surface for thin lamp poles, and pointcloud.npz).
+TRAIN_OBJECTS_RENDER = [
+    "-m", "datagen", "render", "out/train-objects", "--classes", "chair,table,mug,lamp",
+    "--instances", "50", "--views", "1", "--resolution", "64", "--samples", "4",
+    "--seed", "1", "--near-surface", "0.5", "--workers", "2", "--no-progress",
+]  # fmt: skip
+
 MODELS: dict[str, dict[str, Any]] = {
     "convonet-objects": {
         "summary": "3-plane 64^2 ConvONet for chairs, tables, mugs and lamps from 3,000 noisy points",
         "data": "out/train-objects",
         "run": "out/models/convonet-objects",
-        # Seed 1: instance seeds derive from (root seed, class, index), so none of these is an
-        # instance of the demo's seed-0 dataset. One 64 px view each: training reads only
-        # points.npz (half near the surface, for thin lamp poles) and pointcloud.npz.
-        "render": [
-            "-m", "datagen", "render", "out/train-objects", "--classes", "chair,table,mug,lamp",
-            "--instances", "50", "--views", "1", "--resolution", "64", "--samples", "4",
-            "--seed", "1", "--near-surface", "0.5", "--workers", "2", "--no-progress",
-        ],
+        "render": TRAIN_OBJECTS_RENDER,
         "train": [
             "-m", "core", "train", "convonet", "--dataset", "out/train-objects",
             "--out", "out/models/convonet-objects", "--iterations", "800",
@@ -73,13 +75,9 @@ MODELS: dict[str, dict[str, Any]] = {
         "tables, mugs and lamps from 3,000 noisy points",
         "data": "out/train-objects",
         "run": "out/models/sap-objects",
-        # The same 200 seed-1 instances as convonet-objects (its render command), so the two
-        # models are compared on the same data and held-out seeds.
-        "render": [
-            "-m", "datagen", "render", "out/train-objects", "--classes", "chair,table,mug,lamp",
-            "--instances", "50", "--views", "1", "--resolution", "64", "--samples", "4",
-            "--seed", "1", "--near-surface", "0.5", "--workers", "2", "--no-progress",
-        ],
+        # The same 200 seed-1 instances as convonet-objects, so the two models are compared on
+        # the same data and held-out seeds.
+        "render": TRAIN_OBJECTS_RENDER,
         # CPU-sized: batch 8 (published 32) and the 3-plane encoder (published: the 32^3 grid,
         # whose 3D U-Net is 4x slower per step here); DPSR at 128^3 with sigma 2 as published.
         "train": [

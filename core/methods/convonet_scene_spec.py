@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset as TorchDataset
 
-from core.data import _key, load_shape, noisy_subsample, reconstruction_inputs
+from core.data import _key, load_shape, noisy_subsample
 from core.methods.convonet import (
     ConvONet,
     ConvONetConfig,
@@ -37,7 +37,7 @@ from core.methods.convonet import (
     scatter_mean,
 )
 from core.methods.convonet_scene import VolumeFrame, decode_volume, sliding_window_features
-from core.methods.occupancy_spec import OccupancyOptions, OccupancySpec, check_input_cloud
+from core.methods.occupancy_spec import OccupancyOptions, OccupancySpec, load_input_cloud
 from core.registry import Reconstruction, bounded, check_config, register_method
 from datagen.dataset import Dataset, Instance
 
@@ -293,16 +293,8 @@ class ConvONetSceneSpec(OccupancySpec):
     ) -> Reconstruction:
         from core.extract import extract_mesh
 
-        cloud = instance.load_pointcloud()
-        check_input_cloud(
-            cloud.points, instance.root / "pointcloud.npz", config.extraction.box_size
-        )
-        inputs = reconstruction_inputs(
-            instance,
-            cloud.points,
-            config.data.n_inputs,
-            config.data.input_noise,
-            options.input_seed,
+        inputs, cloud = load_input_cloud(
+            instance, config.data, options.input_seed, config.extraction.box_size
         )
         ex = config.extraction
         t0 = time.perf_counter()

@@ -74,6 +74,19 @@ def check_input_cloud(points: np.ndarray, source: Path | str, box_size: float) -
         )
 
 
+def load_input_cloud(
+    instance: Instance, data: Any, seed: int, box_size: float
+) -> tuple[np.ndarray, Any]:
+    """``(inputs (n, 3) float32, the instance's PointCloud)``: pointcloud.npz read and checked
+    (:func:`check_input_cloud` with the cube of side ``box_size``), then the input cloud a
+    method reconstructs from, ``data.n_inputs`` points with ``data.input_noise``
+    (:func:`core.data.reconstruction_inputs`; a point-cloud instance's points as given)."""
+    cloud = instance.load_pointcloud()  # rejects empty and NaN clouds, naming the file
+    check_input_cloud(cloud.points, instance.root / "pointcloud.npz", box_size)
+    inputs = reconstruction_inputs(instance, cloud.points, data.n_inputs, data.input_noise, seed)
+    return inputs, cloud
+
+
 class OccupancySpec(MethodSpec):
     """Base of the occupancy methods' registrations; subclasses set config_cls and build_model."""
 
@@ -128,18 +141,10 @@ class OccupancySpec(MethodSpec):
             raise RegistryError(f"{self.name} {options.extraction} extraction: {problem}")
 
     def input_cloud(self, instance: Instance, config: Any, options: OccupancyOptions) -> np.ndarray:
-        """The input cloud the model reconstructs from (:func:`core.data.reconstruction_inputs`)."""
-        cloud = instance.load_pointcloud()  # rejects empty and NaN clouds, naming the file
-        check_input_cloud(
-            cloud.points, instance.root / "pointcloud.npz", config.extraction.box_size
-        )
-        return reconstruction_inputs(
-            instance,
-            cloud.points,
-            config.data.n_inputs,
-            config.data.input_noise,
-            options.input_seed,
-        )
+        """The input cloud the model reconstructs from (:func:`load_input_cloud`)."""
+        return load_input_cloud(
+            instance, config.data, options.input_seed, config.extraction.box_size
+        )[0]
 
     def reconstruct(
         self,

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 import trimesh
 
-from core.data import OccupancyDataset, reconstruction_inputs
-from core.methods.occupancy_spec import OccupancyOptions, check_input_cloud
+from core.data import OccupancyDataset
+from core.methods.occupancy_spec import OccupancyOptions, load_input_cloud
 from core.methods.sap_net import IndicatorCache, SAPNet, SAPNetConfig, cache_root
 from core.registry import MethodSpec, Reconstruction, register_method
 from datagen.dataset import Dataset, Instance
@@ -117,15 +117,7 @@ class SAPLearnedSpec(MethodSpec):
         from core.dpsr import CANONICAL_SPAN
         from core.nn import eval_mode
 
-        cloud = instance.load_pointcloud()
-        check_input_cloud(cloud.points, instance.root / "pointcloud.npz", CANONICAL_SPAN)
-        inputs = reconstruction_inputs(
-            instance,
-            cloud.points,
-            config.data.n_inputs,
-            config.data.input_noise,
-            options.input_seed,
-        )
+        inputs, _ = load_input_cloud(instance, config.data, options.input_seed, CANONICAL_SPAN)
         t0 = time.perf_counter()
         with eval_mode(model):
             verts, faces = model.mesh(torch.as_tensor(inputs, device=device))

@@ -16,8 +16,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from core.data import reconstruction_inputs
-from core.methods.occupancy_spec import check_input_cloud
+from core.methods.occupancy_spec import load_input_cloud
 from core.registry import (
     MethodSpec,
     Reconstruction,
@@ -108,15 +107,7 @@ class SAPSpec(MethodSpec):
         from core.dpsr import CANONICAL_SPAN
         from core.sap_optim import SAPOptimConfig, reconstruct_cloud
 
-        cloud = instance.load_pointcloud()
-        check_input_cloud(cloud.points, instance.root / "pointcloud.npz", CANONICAL_SPAN)
-        inputs = reconstruction_inputs(
-            instance,
-            cloud.points,
-            config.data.n_inputs,
-            config.data.input_noise,
-            options.input_seed,
-        )
+        inputs, _ = load_input_cloud(instance, config.data, options.input_seed, CANONICAL_SPAN)
         f = config.fit
         optim = SAPOptimConfig(
             grids=_ints(f.grids, "grids"),
