@@ -18,6 +18,12 @@
 (d) exactness of depth and normals: the image pass alone vs the ground-truth pass, 16 spp, on a
     chair (median / p99 / max distance of back-projected depth to the mesh; normal angle errors).
 
+(e) with ``--device gpu`` (a machine with a GPU Cycles can use): whole instances (24 views 128^2,
+    16 spp) rendered on the CPU and on the GPU in this one run, views/s of each and their ratio,
+    and (d)'s exactness checks on the GPU's depth and normals.
+
+    .venv/bin/python bench/bench_render.py --device gpu --only-device
+
 The machine is shared: read the ratios, which hold better than the absolute numbers.
 """
 
@@ -268,13 +274,16 @@ def bench_instances(settings: RenderSettings, n: int, tmp: Path) -> None:
     )
 
 
-def bench_exactness(tmp: Path) -> None:
+def bench_exactness(tmp: Path, device: str = "cpu") -> None:
     import igl
 
     settings = RenderSettings(views=6, resolution=96, samples=16, n_points=1000, n_surface=1000)
-    say("(d) exactness, chair seed 3, 6 views 96^2 16 spp (distances in canonical units):")
+    say(
+        f"(d) exactness, chair seed 3, 6 views 96^2 16 spp, device {device} "
+        "(distances in canonical units):"
+    )
     for exact in (False, True):
-        r = R.Renderer(exact_gt=exact)
+        r = R.Renderer(exact_gt=exact, device=device)
         out = tmp / f"exact{exact}"
         r.render_instance("chair", 3, settings, out)
         r.close()
@@ -306,6 +315,22 @@ def bench_exactness(tmp: Path) -> None:
         )
 
 
+def bench_devices(settings: RenderSettings, n: int, tmp: Path) -> None:
+    """(e): the same instances on the CPU and on the GPU, views/s and the ratio."""
+    say(f"(e) {n} instances x {settings.views} views {settings.resolution}^2, CPU against GPU:")
+    rate = {}
+    for device in ("gpu", "cpu"):  # the GPU first: a machine without one stops at once
+        r = R.Renderer(device=device)
+        views, t = 0, time.perf_counter()
+        for k in range(n):
+            rec = r.render_instance(CLASS, SEED + k, settings, tmp / f"{device}{k}")
+            views += rec["views"]
+        rate[device] = views / (time.perf_counter() - t)
+        say(f"    {device} ({r.device}): {views} views, {rate[device]:.2f} views/s")
+        r.close()
+    say(f"    GPU / CPU: {rate['gpu'] / rate['cpu']:.2f}x")
+
+
 def main() -> None:
     global SHAPE_OVERRIDE
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -315,8 +340,17 @@ def main() -> None:
     ap.add_argument(
         "--big-views", type=int, default=12, help="views for the 82k-face run (0: skip)"
     )
+    ap.add_argument("--device", choices=("cpu", "gpu"), default="cpu", help="gpu: add (e)")
+    ap.add_argument("--only-device", action="store_true", help="only (e) and (d) on the GPU")
     args = ap.parse_args()
     silence_blender()
+    if args.only_device:
+        with tempfile.TemporaryDirectory(prefix="ns-bench-render-") as tmp_s:
+            bench_devices(
+                RenderSettings(views=args.views, resolution=128, samples=16), 2, Path(tmp_s)
+            )
+            bench_exactness(Path(tmp_s), device="gpu")
+        return
 
     settings = RenderSettings(views=args.views, resolution=128, samples=16)
     poses = sample_cameras(settings, R._rng(SEED, R.STREAM_CAMERAS))
@@ -342,6 +376,9 @@ def main() -> None:
             RenderSettings(views=args.views, resolution=128, samples=16), args.instances, tmp
         )
         bench_exactness(tmp)
+        if args.device == "gpu":
+            bench_devices(settings, 2, tmp)
+            bench_exactness(tmp, device="gpu")
     say(f"peak RSS at exit {peak_rss_mb():.0f} MB")
 
 

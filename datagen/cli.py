@@ -26,6 +26,7 @@ from .errors import PipelineError
 from .planning import parse_shard, plan, shard
 from .progress import error_line, protocol_requested
 from .settings import CAMERA_SAMPLERS, TEXTURES, JobSpec, RenderSettings
+from .worker_protocol import DEVICE_REQUESTS
 from .workers import inside_blender
 
 EXPORT_FORMATS = ("nerf", "srn", "onet", "idr")
@@ -333,6 +334,24 @@ def build_parser(
         help="interpreter with the bpy module for the workers (default: this one)",
     )
     g.add_argument(
+        "--device",
+        choices=DEVICE_REQUESTS,
+        default="cpu",
+        help="Cycles device: the CPU; a GPU (OptiX, else CUDA, HIP, oneAPI, Metal; an error "
+        "when there is none); or auto (a GPU when there is one). Depth and normals are exact "
+        "on either; params.json records the device that rendered each instance",
+    )
+    g.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="render each shard as a Ray task (one Blender each) on the Ray cluster at ADDRESS "
+        "(auto, HOST:PORT, ray://HOST:10001); without ADDRESS a local Ray with --workers CPUs "
+        "is started for the run (docs/SCALE_OUT.md)",
+    )
+    g.add_argument(
         "--no-progress", action="store_true", help="no progress bar or per-instance lines"
     )
     g.add_argument(
@@ -503,9 +522,19 @@ def _cmd_render(args: argparse.Namespace, in_process: bool | None, protocol: boo
         restart_every=args.restart_every,
         progress="none" if args.no_progress else ("protocol" if args.progress_lines else "auto"),
         # Inside Blender the workers would be further Blenders; one worker is this process.
-        in_process=(inside_blender() if in_process is None else in_process) and args.workers == 1,
+        # In Blender's own process only on the CPU: a GPU choice is per process (Cycles'
+        # preferences), and the user's session keeps its own.
+        in_process=(inside_blender() if in_process is None else in_process)
+        and args.workers == 1
+        and args.device == "cpu",
         worker_python=args.worker_python,
+        device=args.device,
     )
+    if args.ray is not None:
+        from .ray_runner import RayOptions
+
+        options.in_process = False
+        options.ray = RayOptions(address=args.ray)
     summary = render_dataset(args.out, job, options)
     print(summary.line())
     if summary.interrupted:

@@ -80,6 +80,8 @@ class RunOptions:
     in_process: bool = False  # render in this process (inside Blender's own Python)
     worker_python: str | None = None  # interpreter with bpy for the workers (default: this one)
     stream: IO[str] | None = None  # where progress and warnings go (default sys.stderr)
+    ray: Any = None  # a datagen.ray_runner.RayOptions: render the shards as Ray tasks
+    device: str = "cpu"  # Cycles device: "cpu", "gpu" (an error without one) or "auto"
 
 
 @dataclass
@@ -94,6 +96,8 @@ class RunSummary:
     wall_s: float = 0.0
     peak_worker_rss_mb: float | None = None
     worker_starts: int = 0  # worker processes started (periodic restarts and crashes included)
+    ray: dict[str, Any] | None = None  # a Ray run: tasks, crashes retried, worker starts, nodes
+    devices: set[str] = field(default_factory=set)  # Cycles devices the workers rendered on
     blender_version: str | None = None
     interrupted: int | None = None  # the signal number when stopped by SIGINT / SIGTERM
     warnings: list[str] = field(default_factory=list)
@@ -321,6 +325,8 @@ def _run(
         if todo:
             if options.in_process:
                 _render_in_process(out, job, todo, store, summary, progress, peaks, run_job)
+            elif options.ray is not None:
+                _render_with_ray(out, job, options, todo, store, summary, progress, peaks)
             else:
                 _render_with_workers(out, job, options, todo, store, summary, progress, peaks)
     except (KeyboardInterrupt, _Interrupted) as e:
@@ -374,6 +380,9 @@ def _run_entry(options: RunOptions, summary: RunSummary) -> dict[str, Any]:
         "peak_worker_rss_mb": summary.peak_worker_rss_mb,
         "blender_version": summary.blender_version,
         "interrupted": bool(summary.interrupted),
+        "device": options.device,
+        "render_devices": sorted(summary.devices),
+        **({"ray": summary.ray} if summary.ray is not None else {}),
     }
 
 
@@ -439,6 +448,21 @@ def _render_in_process(
         _handle_result(inst, msg, store, summary, progress, peaks)
 
 
+def _hello_handler(summary: RunSummary, store: ManifestStore) -> Callable[[dict[str, Any]], None]:
+    """What a worker's hello tells the run: the Blender version (into the manifest, once) and the
+    Cycles device it renders on."""
+
+    def on_hello(msg: dict[str, Any]) -> None:
+        if msg.get("device"):
+            summary.devices.add(str(msg["device"]))
+        if msg.get("blender_version") and not summary.blender_version:
+            summary.blender_version = msg["blender_version"]
+            with store.locked() as doc:
+                doc["blender_version"] = doc.get("blender_version") or summary.blender_version
+
+    return on_hello
+
+
 def _render_with_workers(
     out: Path,
     job: JobSpec,
@@ -449,12 +473,7 @@ def _render_with_workers(
     progress: _ProgressDisplay,
     peaks: list[float],
 ) -> None:
-    def on_hello(msg: dict[str, Any]) -> None:
-        if msg.get("blender_version") and not summary.blender_version:
-            summary.blender_version = msg["blender_version"]
-            with store.locked() as doc:
-                doc["blender_version"] = doc.get("blender_version") or summary.blender_version
-
+    on_hello = _hello_handler(summary, store)
     pool = WorkerPool(
         options.workers,
         restart_every=options.restart_every,
@@ -462,6 +481,7 @@ def _render_with_workers(
         on_hello=on_hello,
         on_view=progress.view_done,
         on_reply=lambda inst, msg: _handle_result(inst, msg, store, summary, progress, peaks),
+        device=options.device,
     )
     try:
         pool.run(todo, lambda inst: job_message(inst, out, job.settings))
@@ -471,6 +491,39 @@ def _render_with_workers(
             pool.stop()
         finally:
             summary.worker_starts = pool.starts
+
+
+def _render_with_ray(
+    out: Path,
+    job: JobSpec,
+    options: RunOptions,
+    todo: list[PlannedInstance],
+    store: ManifestStore,
+    summary: RunSummary,
+    progress: _ProgressDisplay,
+    peaks: list[float],
+) -> None:
+    from .ray_runner import render_with_ray
+
+    on_hello = _hello_handler(summary, store)
+    root = out.resolve()  # tasks may run in another working directory, or on another node
+    settings = job.settings
+    stats = render_with_ray(
+        root,
+        todo,
+        lambda inst: job_message(inst, root, settings),
+        options.ray,
+        workers=options.workers,
+        restart_every=options.restart_every,
+        worker_python=options.worker_python,
+        device=options.device,
+        on_hello=on_hello,
+        on_view=progress.view_done,
+        on_reply=lambda inst, msg: _handle_result(inst, msg, store, summary, progress, peaks),
+        on_note=progress.note,
+    )
+    summary.worker_starts = stats["worker_starts"]
+    summary.ray = stats
 
 
 # ----------------------------------------------------------------------------------------------

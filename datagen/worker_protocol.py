@@ -6,7 +6,8 @@ line; every line a worker writes on its protocol stream starts with :data:`PROTO
 Blender's own chatter (its banner, ``Fra:1 Mem:...`` render logs) can share a pipe with the
 protocol without confusing it.
 
-- worker -> coordinator, first: ``{"type": "hello", "pid", "blender_version", "versions"}``;
+- worker -> coordinator, first: ``{"type": "hello", "pid", "blender_version", "versions",
+  "device"}`` (the Cycles device it renders on, after ``$NS_RENDER_DEVICE``);
 - coordinator -> worker, on stdin: a job (:func:`job_message`) ``{"type": "job", "id", "class",
   "index", "seed", "out", "settings"}``; ``out`` is the instance directory to create;
 - worker -> coordinator, after each view: ``{"type": "progress", "id", "done", "total"}``;
@@ -28,6 +29,11 @@ if TYPE_CHECKING:  # pragma: no cover
     from .settings import RenderSettings
 
 PROTOCOL_PREFIX = "@@datagen "
+#: The environment variable that tells a worker which device to render on (``--device``).
+DEVICE_ENV = "NS_RENDER_DEVICE"
+#: Values of ``--device``: the CPU (the default), a GPU (an error when there is none), or a GPU
+#: when there is one.
+DEVICE_REQUESTS = ("cpu", "gpu", "auto")
 
 
 def job_message(inst: PlannedInstance, out: Path, settings: RenderSettings) -> dict[str, Any]:

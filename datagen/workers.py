@@ -40,7 +40,7 @@ from .scratch import (
     scratch_base,
     sweep_dead_owned_dirs,
 )
-from .worker_protocol import decode
+from .worker_protocol import DEVICE_ENV, decode
 
 if TYPE_CHECKING:  # pragma: no cover
     from .planning import PlannedInstance
@@ -199,7 +199,8 @@ class WorkerPool:
     ``on_hello(message)``: a worker is up (its hello names the Blender version);
     ``on_view(instance id)``: one more view of an instance in flight;
     ``on_reply(instance, message)``: an instance ended, with the worker's ``result`` or ``error``
-    reply, or an ``error`` made here when its worker died while rendering it.
+    reply, or an ``error`` made here when its worker died while rendering it (that one carries
+    ``"crashed": True``; a Ray task raises on it so that Ray retries the task).
     :attr:`starts` counts the worker processes started (restarts and replacements included).
     """
 
@@ -212,11 +213,13 @@ class WorkerPool:
         on_hello: Callable[[dict[str, Any]], None],
         on_view: Callable[[str], None],
         on_reply: Reply,
+        device: str = "cpu",
     ) -> None:
         self.size = size
         self.restart_every = restart_every
         self.cmd = worker_command(python)
         self.env = worker_env()
+        self.env[DEVICE_ENV] = device  # "cpu" | "gpu" | "auto": the workers' Cycles device
         self.on_hello = on_hello
         self.on_view = on_view
         self.on_reply = on_reply
@@ -269,6 +272,7 @@ class WorkerPool:
                                 f"last output: {w.tail_text(3)!r}"
                             ),
                             "traceback": w.tail_text(40),
+                            "crashed": True,
                         },
                     )
                 if pending and len(workers) < n_slots:

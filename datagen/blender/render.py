@@ -52,6 +52,7 @@ from ..encode import png_bytes as encode_png
 from ..provenance import versions
 from ..scratch import RENDER_SCRATCH_PREFIX, make_owned_dir, scratch_base, sweep_dead_owned_dirs
 from ..settings import RenderSettings
+from ..worker_protocol import DEVICE_ENV
 from ..writers import InstanceWriter
 from . import scene as sc
 from .camera import new_camera, set_camera_K_c2w
@@ -386,11 +387,19 @@ class Renderer:
     SCENE_NAME = "ns_render"
 
     def __init__(
-        self, *, reset: bool = True, threads: int | None = None, exact_gt: bool = True
+        self,
+        *,
+        reset: bool = True,
+        threads: int | None = None,
+        exact_gt: bool = True,
+        device: str | None = None,
     ) -> None:
         if reset:
             sc.reset_blender()
         self.threads = threads
+        # "cpu" | "gpu" | "auto" (None: $NS_RENDER_DEVICE, else the CPU); resolved to "CPU" or a
+        # Cycles GPU backend (params.json records which rendered the instance).
+        self.device = sc.select_device(device or os.environ.get(DEVICE_ENV) or "cpu")
         self.exact_gt = exact_gt
         # A scene of our own (Blender makes the name unique), so that several renderers, or one
         # inside a user's session, never render each other's objects.
@@ -427,7 +436,7 @@ class Renderer:
         """Put ``shape`` (and its lights) into the scene; returns the render metadata for
         params.json (resolved texture, lighting)."""
         self.clear()
-        sc.configure_cycles(self.scene, settings, self.threads)
+        sc.configure_cycles(self.scene, settings, self.threads, self.device)
         self.scene.cycles.filter_width = IMAGE_FILTER_WIDTH
         self._samples = settings.samples
         self._denoise = settings.denoise
@@ -594,7 +603,7 @@ class Renderer:
                 "render": {
                     **render_meta,
                     "engine": "CYCLES",
-                    "device": "CPU",
+                    "device": self.device,
                     "image_pass": {"samples": settings.samples, "filter_width": IMAGE_FILTER_WIDTH},
                     "gt_pass": {"samples": GT_SAMPLES, "filter_width": GT_FILTER_WIDTH}
                     if self.exact_gt

@@ -5,7 +5,8 @@ What this module sets up, and why:
 * an empty scene from factory settings (:func:`reset_blender`), so nothing from a user's
   startup file or preferences changes what is rendered;
 * Cycles on the CPU, chosen explicitly (``scene.cycles.device = 'CPU'``) rather than letting
-  Blender auto-select a GPU, so every machine renders the same way;
+  Blender auto-select a GPU, so every machine renders the same way; a GPU only when the run asks
+  for one (:func:`select_device`: ``--device gpu|auto``, OptiX before CUDA, HIP, oneAPI, Metal);
 * fixed sample count (adaptive sampling off), so every pixel takes exactly ``samples`` samples
   and coverage (alpha) is a multiple of 1 / samples;
 * ``film_transparent`` unless a background colour is given, ``view_transform = 'Standard'`` (the
@@ -33,6 +34,7 @@ import bpy
 import numpy as np
 
 from ..settings import RenderSettings
+from ..worker_protocol import DEVICE_REQUESTS
 
 #: Blender >= 5.0 (multilayer EXR needs ``media_type`` first; ``use_nodes`` is deprecated).
 BLENDER_5 = bpy.app.version >= (5, 0, 0)
@@ -61,14 +63,81 @@ def set_use_nodes(idblock: Any) -> None:
         idblock.use_nodes = True
 
 
-def configure_cycles(scene: Any, settings: RenderSettings, threads: int | None = None) -> None:
-    """Cycles on the CPU with the sampling, film, colour and pass settings of ``settings``.
+#: Cycles' GPU backends, in the order ``--device gpu`` tries them (OptiX is NVIDIA's fastest).
+GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
+
+_selected: dict[str, str] = {}
+
+
+def gpu_backends() -> dict[str, list[str]]:
+    """``{backend: [device names]}`` for each Cycles GPU backend that has a device here."""
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    found = {}
+    for kind in GPU_BACKENDS:
+        try:
+            prefs.compute_device_type = kind
+        except TypeError:  # not a backend of this build or platform (Metal off macOS)
+            continue
+        prefs.refresh_devices()
+        names = [d.name for d in prefs.get_devices_for_type(kind) if d.type == kind]
+        if names:
+            found[kind] = names
+    prefs.compute_device_type = "NONE"
+    return found
+
+
+def select_device(request: str) -> str:
+    """The Cycles device for ``request`` (``"cpu"``, ``"gpu"``, ``"auto"``): ``"CPU"`` or the
+    GPU backend used (one of :data:`GPU_BACKENDS`), whose GPUs are then enabled in Cycles'
+    preferences for this process (CPU devices off: one Blender process renders on the GPUs it
+    sees, ``CUDA_VISIBLE_DEVICES`` and friends decide which). ``"auto"``: a GPU when there is
+    one, else the CPU. Raises RuntimeError for ``"gpu"`` with no GPU Cycles can use.
+    Detected once per process."""
+    if request not in DEVICE_REQUESTS:
+        raise ValueError(f"device must be one of {DEVICE_REQUESTS}, got {request!r}")
+    if request not in _selected:
+        device = "CPU"
+        if request != "cpu":
+            backends = gpu_backends()
+            if backends:
+                device = next(iter(backends))
+            elif request == "gpu":
+                raise RuntimeError(
+                    "--device gpu: Cycles finds no GPU here (tried "
+                    + ", ".join(GPU_BACKENDS)
+                    + "); render with --device cpu or auto"
+                )
+        _selected[request] = device
+    enable_device(_selected[request])
+    return _selected[request]
+
+
+def enable_device(device: str) -> None:
+    """Point Cycles' preferences at ``device`` (``"CPU"``: nothing to do) with every GPU of that
+    backend on and the CPU off. Called again for each scene set-up: a factory reset
+    (:func:`reset_blender`) also resets the preferences."""
+    if device == "CPU":
+        return
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    prefs.compute_device_type = device
+    prefs.refresh_devices()
+    for d in prefs.devices:
+        d.use = d.type == device
+
+
+def configure_cycles(
+    scene: Any, settings: RenderSettings, threads: int | None = None, device: str = "CPU"
+) -> None:
+    """Cycles with the sampling, film, colour and pass settings of ``settings``.
 
     ``threads``: a fixed render thread count (None = Blender's automatic, all cores).
+    ``device``: ``"CPU"`` or a GPU backend already chosen by :func:`select_device`.
     """
     scene.render.engine = "CYCLES"
     cy = scene.cycles
-    cy.device = "CPU"  # explicit: never let Blender pick a GPU on machines that have one
+    # Explicit: never let Blender pick a GPU on machines that have one unless the run asked.
+    enable_device(device)
+    cy.device = "CPU" if device == "CPU" else "GPU"
     cy.samples = settings.samples
     cy.use_adaptive_sampling = False  # every pixel takes exactly `samples` samples
     cy.use_denoising = bool(settings.denoise)

@@ -49,7 +49,7 @@ from typing import IO, Any
 from ..dataset import atomic_instance_dir, is_instance_dir
 from ..manifest import directory_sha256
 from ..settings import RenderSettings
-from ..worker_protocol import encode
+from ..worker_protocol import DEVICE_ENV, encode
 
 RenderFn = Callable[..., dict[str, Any]]
 
@@ -187,6 +187,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         render = load_render_fn()
         import bpy  # noqa: F401  (the renderer imports it; the hello reports its version)
+
+        from .scene import select_device
+
+        # The device first: `--device gpu` without a GPU stops the run before any instance.
+        device = select_device(os.environ.get(DEVICE_ENV) or "cpu")
     except Exception as e:
         print(
             f"datagen worker: cannot load the renderer in {sys.executable}: {type(e).__name__}: {e}",
@@ -203,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             "pid": os.getpid(),
             "blender_version": blender_version(),
             "versions": versions(),
+            "device": device,
         },
     )
     for line in sys.stdin:

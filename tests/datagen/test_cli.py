@@ -94,6 +94,7 @@ def test_render_writes_a_dataset_the_reader_accepts(dataset: Path) -> None:
         assert inst.params()  # non-empty parameter vector
     run_entry = ds.manifest["runs"][-1]
     assert run_entry["rendered"] == 3 and run_entry["views"] == 6 and not run_entry["in_process"]
+    assert run_entry["device"] == "cpu" and run_entry["render_devices"] == ["CPU"]
 
 
 def test_rerun_of_a_complete_dataset_renders_nothing(dataset: Path) -> None:
@@ -306,6 +307,25 @@ def test_bad_arguments_in_a_real_process(tmp_path: Path) -> None:
         == "python -m datagen render: error: argument --views: must be at least 1, got -3"
     )
     assert "Traceback" not in r.stderr and not (tmp_path / "ds").exists()
+
+
+def test_device_gpu_renders_on_a_gpu_or_stops_before_any_output(tmp_path: Path) -> None:
+    """``--device gpu``: on a machine with a GPU the instance renders there (params.json names
+    the backend); without one the run stops at the workers' start with the reason, exit 1, and
+    leaves no dataset folder."""
+    out = tmp_path / "ds"
+    r = run(sys.executable, "-m", "datagen", "render", str(out), "--classes", "mug",
+            "--instances", "1", *TINY, "--device", "gpu", "--no-progress")  # fmt: skip
+    if r.returncode == 0:
+        params = read_json(out / "mug" / "000000" / "params.json")
+        assert params["render"]["device"] in ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
+        run_entry = read_json(out / "manifest.json")["runs"][-1]
+        assert run_entry["device"] == "gpu"
+        assert run_entry["render_devices"] == [params["render"]["device"]]
+    else:
+        assert r.returncode == 1, r.stderr
+        assert "--device gpu: Cycles finds no GPU here" in r.stderr
+        assert "Traceback" not in r.stderr and not out.exists()
 
 
 @pytest.mark.parametrize("command", [[], ["render"], ["export"], ["preview"]])
