@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from core.registry import bounded, check_config
+from core.registry import RegistryError, bounded, check_config
 
 
 @dataclass
@@ -66,14 +66,43 @@ class SRNLossConfig:
 class SRNDataConfig:
     """Training rays: ``n_rays`` random pixels of one training view per item, views reduced to
     ``resolution`` (a divisor of the dataset's) with their intrinsics; every ``holdout``-th view of
-    each instance is kept out of training for validation (0: none)."""
+    each instance is kept out of training for validation (0: none).
+
+    ``curriculum``: earlier stages at other resolutions, ``"RES:UNTIL,..."``, SRN's 64 -> 128 px
+    schedule being ``resolution 128, curriculum "64:N"``: 64 px views until iteration N, then
+    ``resolution``. Validation and reconstruction always use ``resolution``."""
 
     resolution: int = bounded(64, ge=4)
     n_rays: int = bounded(1024, ge=1)
     holdout: int = bounded(8, ge=0)
+    curriculum: str = ""
 
     def __post_init__(self) -> None:
         check_config(self)
+        self.stages()  # a malformed schedule fails here, naming itself
+
+    def stages(self) -> list[tuple[int, int]]:
+        """The curriculum as ``[(until_iteration, resolution), ...]``, iterations increasing."""
+        out: list[tuple[int, int]] = []
+        for part in filter(None, (p.strip() for p in self.curriculum.split(","))):
+            try:
+                res, until = (int(x) for x in part.split(":"))
+            except ValueError:
+                raise RegistryError(
+                    f"data.curriculum {self.curriculum!r}: expected RES:UNTIL_ITERATION[,...], "
+                    f"got {part!r}"
+                ) from None
+            if res < 4 or until < 1 or (out and until <= out[-1][0]):
+                raise RegistryError(
+                    f"data.curriculum {self.curriculum!r}: resolutions >= 4 and iterations "
+                    "increasing from 1"
+                )
+            out.append((until, res))
+        return out
+
+    def resolution_at(self, iteration: int) -> int:
+        """The training resolution at ``iteration``."""
+        return next((res for until, res in self.stages() if iteration < until), self.resolution)
 
 
 @dataclass

@@ -128,11 +128,15 @@ class RayDataset(TorchDataset):
         config: SRNMethodConfig,
         seed: int,
         items: list[tuple[int, int]] | None = None,
+        global_batch: int = 1,
     ) -> None:
         d = config.data
         self.instances, self.seed, self.n_rays = instances, seed, d.n_rays
         self.items = items
-        self.views: dict[tuple[int, int], ViewRays] = {}
+        self.data, self.global_batch = d, max(1, global_batch)
+        # Training views at every resolution of the curriculum (validation: data.resolution).
+        resolutions = {d.resolution} | ({r for _, r in d.stages()} if items is None else set())
+        self.views: dict[tuple[int, int, int], ViewRays] = {}
         self.train_views: list[list[int]] = []
         for k, inst in enumerate(instances):
             n = len(inst.views())
@@ -143,22 +147,30 @@ class RayDataset(TorchDataset):
                 raise DatasetError(inst.path(CAMERAS), f"{n} views leave none to train on")
             self.train_views.append(train)
             for i in train if items is None else [v for kk, v in items if kk == k]:
-                self.views[(k, i)] = load_view(inst, i, d.resolution)
+                for res in resolutions:
+                    self.views[(k, i, res)] = load_view(inst, i, res)
 
     def __len__(self) -> int:
         return len(self.instances) if self.items is None else len(self.items)
+
+    def resolution_for_epoch(self, epoch: int) -> int:
+        """The curriculum's resolution for the items of ``epoch``: that of the iteration the
+        epoch starts in (the sampler draws ``global_batch`` items per iteration), so a stage
+        switches at the first epoch boundary at or after its iteration, and an item stays a
+        function of its (epoch, index) key alone (exact resume)."""
+        return self.data.resolution_at(epoch * len(self.instances) // self.global_batch)
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
         epoch, index = _key(key)
         if self.items is not None:
             k, i = self.items[index]
-            v = self.views[(k, i)]
+            v = self.views[(k, i, self.data.resolution)]
             return {"idx": k, "origins": v.origins, "directions": v.directions, "rgb": v.rgb}
         if not 0 <= index < len(self):
             raise IndexError(index)
         rng = np.random.default_rng([self.seed, epoch, index])
         i = self.train_views[index][rng.integers(len(self.train_views[index]))]
-        v = self.views[(index, i)]
+        v = self.views[(index, i, self.resolution_for_epoch(epoch))]
         pick = rng.choice(len(v.rgb), size=self.n_rays, replace=self.n_rays > len(v.rgb))
         return {
             "idx": index,
@@ -253,7 +265,10 @@ class SRNSpec(MethodSpec):
         m.latent_ids = ",".join(ids)
         m.n_latents = 0 if m.single_scene else len(ids)
         instances = [dataset.instance(i) for i in ids]
-        out = {"train": RayDataset(instances, config, train.seed)}
+        from core import distributed
+
+        global_batch = int(train.batch_size or 1) * distributed.context().world_size
+        out = {"train": RayDataset(instances, config, train.seed, global_batch=global_batch)}
         held = [
             (k, i)
             for k, inst in enumerate(instances)
@@ -406,7 +421,7 @@ class SRNSpec(MethodSpec):
             for j in range(min(4, len(dataset))):
                 item = dataset[j]
                 k, i = dataset.items[j] if dataset.items else (item["idx"], 0)
-                v = dataset.views[(k, i)]
+                v = dataset.views[(k, i, dataset.data.resolution)]
                 z = model.latent(torch.tensor([item["idx"]], device=device))
                 rgb, _ = render_rays(model, z, item["origins"], item["directions"], 8192)
                 top.append(to_uint8((item["rgb"].reshape(v.height, v.width, 3) + 1) / 2))

@@ -164,6 +164,46 @@ def test_single_scene_mode_learns_its_scene(make_dataset, synth, tmp_path: Path)
     assert max(val[-10:]) > val[0] + 3.0, (val[0], max(val[-10:]))
 
 
+def test_curriculum_switches_resolution_at_its_iteration(
+    synthetic_dataset: Path, tmp_path: Path, capsys
+) -> None:
+    """``--data.curriculum 12:4`` with ``--data.resolution 24``: items of the epochs that start
+    before iteration 4 are rays of 12 px views (block means of the 48 px renders), later ones of
+    24 px views; validation stays at 24 px; a malformed schedule is refused by name."""
+    from core.methods.srn import SRNDataConfig
+    from core.methods.srn_spec import RayDataset, SRNMethodConfig
+
+    data = ds.Dataset(synthetic_dataset)
+    instances = [data.instance(i) for i in data.split("train")]
+    config = SRNMethodConfig(data=SRNDataConfig(resolution=24, n_rays=64, curriculum="12:4"))
+    rays = RayDataset(instances, config, seed=0, global_batch=2)
+    n = len(instances)
+    assert config.data.stages() == [(4, 12)]
+    for epoch in range(6):
+        want = 12 if epoch * n // 2 < 4 else 24
+        assert rays.resolution_for_epoch(epoch) == want
+        pixels = {
+            tuple(d)
+            for i in range(len(instances[0].views()))
+            if (0, i, want) in rays.views
+            for d in rays.views[(0, i, want)].directions
+        }
+        item = rays[(epoch, 0)]
+        assert {tuple(d) for d in item["directions"]} <= pixels  # rays of that resolution
+    assert {key[2] for key in rays.views} == {12, 24}
+    # The run: trains through the switch and validates at 24 px.
+    out = tmp_path / "run"
+    argv = ["train", "srn", "--dataset", str(synthetic_dataset), "--out", str(out)]
+    argv += ["--iterations", "8", "--validate-every", "8", "--no-progress-bar", *FLAGS]
+    assert main([*argv, "--data.curriculum", "12:4"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["method_config"]["data"]["curriculum"] == "12:4"
+    for bad in ("12", "12:0", "12:4,8:2", "x:4"):
+        assert main([*argv, "--data.curriculum", bad, "--out", str(tmp_path / "bad")]) != 0
+        assert "data.curriculum" in capsys.readouterr().err
+        assert not (tmp_path / "bad").exists()
+
+
 def test_bad_inputs_are_named(
     synthetic_dataset: Path, copy_dataset, tmp_path: Path, capsys
 ) -> None:
