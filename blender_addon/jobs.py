@@ -368,8 +368,9 @@ def child_env(
     pythonpath: Sequence[str | os.PathLike[str]] = (), base: dict[str, str] | None = None
 ) -> dict[str, str]:
     """Environment for a child: ``pythonpath`` entries first on PYTHONPATH (so ``-m datagen``
-    resolves to the extension's own copy), unbuffered output (progress arrives as it happens) and
-    the protocol flag."""
+    resolves to the extension's own copy), unbuffered output (progress arrives as it happens),
+    no user site-packages (a ``~/.local`` numpy must not shadow Blender's) and the protocol
+    flag."""
     env = dict(os.environ if base is None else base)
     parts = [str(p) for p in pythonpath]
     if env.get("PYTHONPATH"):
@@ -377,6 +378,7 @@ def child_env(
     if parts:
         env["PYTHONPATH"] = os.pathsep.join(parts)
     env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONNOUSERSITE"] = "1"
     env[PROTOCOL_ENV] = PROTOCOL_VERSION
     return env
 
@@ -387,11 +389,14 @@ def blender_script_launcher(blender: str, script: str | os.PathLike[str]) -> lis
     For datagen that script is ``datagen/blender/entry.py``, which takes exactly the arguments of
     ``python -m datagen`` (Blender's bundled Python has bpy built in but cannot ``import bpy`` as a
     plain interpreter, so ``<bundled python> -m datagen`` would not work).
+    ``--python-use-system-env`` lets the child's Python read PYTHONPATH, which carries the
+    extension's wheels (``--factory-startup`` loads no extensions, so Blender would not add them).
     """
     return [
         blender,
         "--background",
         "--factory-startup",
+        "--python-use-system-env",
         "--python-exit-code",
         "1",
         "--python",

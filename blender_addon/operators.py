@@ -9,7 +9,9 @@ message. Importers leave the file unchanged on any failure (see ``transaction``)
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
+import time
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -21,6 +23,10 @@ from ..datagen.bundle import is_bundle_dir
 from ..datagen.dataset import DatasetError, check_instance_id, check_replaceable, make_temp_dir
 from . import importers, jobs, preferences, props, runner, selection_dataset
 from .formats import InputError
+from .setup_core import venv_python
+
+#: The child script of "Set up reconstruction" (stdlib + datagen.progress; run by the base Python).
+SETUP_SCRIPT = Path(__file__).resolve().parent / "setup_core.py"
 
 
 def _run_reporting(op: bpy.types.Operator, fn: Callable[[], set[str]]) -> set[str]:
@@ -190,6 +196,74 @@ def _finish_or_leave(op: bpy.types.Operator, slot: str, mode: str, timeout: floa
     return {"FINISHED"}
 
 
+# ----------------------------------------------------------------------------------------------
+# Readiness: why a button cannot work yet. ``poll`` (greys the button, its tooltip says why via
+# ``poll_message_set``) checks what the operator cannot be told: the interpreters, the libraries,
+# the selection. The button's own settings (an empty output folder) are checked by
+# ``*_settings_blocker``, which the panel uses to grey the button and the operator's
+# ``description`` to explain it in the tooltip; execute still checks everything.
+
+
+def _poll_with(cls: type, reason: str | None) -> bool:
+    if reason:
+        cls.poll_message_set(reason)
+        return False
+    return True
+
+
+def _describe(cls: type, reason: str | None) -> str:
+    doc = " ".join((cls.__doc__ or "").split())
+    return f"{doc}.\nCannot run yet: {reason}" if reason else doc
+
+
+def selection_blocker(context: bpy.types.Context, what: str = "render") -> str | None:
+    """Why there is nothing to render or reconstruct in the selection (None: there is)."""
+    objs = getattr(context, "selected_objects", None) or []
+    if not any(o.type in selection_dataset.RENDERABLE for o in objs):
+        return f"Select the objects to {what} (meshes, or vertices of a point cloud) in the 3D Viewport"
+    return None
+
+
+def dataset_settings_blocker(p: Any) -> str | None:
+    """Why Render Dataset's settings ``p`` (operator properties or the panel's) cannot run."""
+    if not p.out:
+        return "Choose the Output folder to write the dataset into"
+    if not any(c.strip() for c in p.classes.split(",")):
+        return "Give at least one class (e.g. chair,mug)"
+    return None
+
+
+def selection_settings_blocker(context: bpy.types.Context, p: Any) -> str | None:
+    return selection_blocker(context) or (
+        None if p.out else "Choose the Output folder to write the instance into"
+    )
+
+
+def reconstruct_settings_blocker(context: bpy.types.Context, p: Any) -> str | None:
+    """Why Reconstruct's settings ``p`` cannot run (the interpreter is poll's business)."""
+    if p.source == "SELECTION":
+        reason = selection_blocker(context, "reconstruct")
+        if reason:
+            return reason
+    elif not p.dataset:
+        return "Choose the Dataset folder that holds the instance"
+    elif not p.instance:
+        return "Name the Instance to reconstruct (<class>/<id>)"
+    if not p.model.strip() and p.method not in props.TRAINING_FREE and not p.checkpoint:
+        return "Choose a Checkpoint, name a Shipped model, or pick a method that needs none (SAP)"
+    return None
+
+
+class Prefixed:
+    """The panel's settings (``Scene.neural_scenes``) seen with an operator's property names."""
+
+    def __init__(self, settings: Any, prefix: str) -> None:
+        self._settings, self._prefix = settings, prefix
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._settings, self._prefix + name)
+
+
 def _require_dir(path: str, what: str) -> Path:
     if not path:
         raise InputError(Path("."), f"choose the {what}")
@@ -209,6 +283,14 @@ class NS_OT_render_dataset(bpy.types.Operator):
             name="Timeout", description="Seconds (Wait mode; 0 = none)", default=0.0, min=0.0
         ),
     }
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        return _poll_with(cls, preferences.render_blocker(preferences.get_prefs(context)))
+
+    @classmethod
+    def description(cls, context: bpy.types.Context, properties: Any) -> str:
+        return _describe(cls, dataset_settings_blocker(properties))
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         def run() -> set[str]:
@@ -301,6 +383,14 @@ class NS_OT_render_selection(bpy.types.Operator):
         "timeout": bpy.props.FloatProperty(name="Timeout", default=0.0, min=0.0),
     }
 
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        return _poll_with(cls, selection_blocker(context))
+
+    @classmethod
+    def description(cls, context: bpy.types.Context, properties: Any) -> str:
+        return _describe(cls, selection_settings_blocker(context, properties))
+
     def execute(self, context: bpy.types.Context) -> set[str]:
         def run() -> set[str]:
             out = _require_dir(_abspath(self.out), "output folder")
@@ -350,6 +440,14 @@ class NS_OT_reconstruct(bpy.types.Operator):
         "import_result": bpy.props.BoolProperty(name="Import result", default=True),
         "timeout": bpy.props.FloatProperty(name="Timeout", default=0.0, min=0.0),
     }
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        return _poll_with(cls, preferences.core_blocker(preferences.get_prefs(context)))
+
+    @classmethod
+    def description(cls, context: bpy.types.Context, properties: Any) -> str:
+        return _describe(cls, reconstruct_settings_blocker(context, properties))
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         def run() -> set[str]:
@@ -462,6 +560,93 @@ class NS_OT_reconstruct(bpy.types.Operator):
         return _run_reporting(self, run)
 
 
+class NS_OT_setup_reconstruction(bpy.types.Operator):
+    """Make a Python environment for reconstruction: a venv (made with Blender's own Python
+    unless another is named) holding torch and core's pinned requirements, checked by running
+    python -m core --help, then recorded as 'Python for core'. Takes minutes and about 1.5 GB"""
+
+    bl_idname = "ns.setup_reconstruction"
+    bl_label = "Set up reconstruction"
+
+    python: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Base Python", description="Empty: the preference, else Blender's own Python",
+        subtype="FILE_PATH", default="",
+    )  # fmt: skip
+    wheels: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Wheel folder", description="Empty: the preference (empty: the package index)",
+        subtype="DIR_PATH", default="",
+    )  # fmt: skip
+    env_root: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Environments in", description="Empty: the preference, else the extension's user folder",
+        subtype="DIR_PATH", default="",
+    )  # fmt: skip
+    mode: props.mode_prop()  # type: ignore[valid-type]
+    timeout: bpy.props.FloatProperty(name="Timeout", default=0.0, min=0.0)  # type: ignore[valid-type]
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        if runner.is_running("setup"):
+            return _poll_with(cls, "A setup is running: wait for it, or cancel it")
+        if not preferences.CORE_REQUIREMENTS.is_file():
+            return _poll_with(
+                cls, f"{preferences.CORE_REQUIREMENTS} is missing: reinstall the extension"
+            )
+        return True
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        def run() -> set[str]:
+            prefs = preferences.get_prefs(context)
+            base = _abspath(self.python) or preferences.setup_base_python(prefs)
+            wheels = _abspath(self.wheels) or (
+                preferences._abs(prefs.setup_wheels) if prefs.setup_wheels else ""
+            )
+            if wheels and not Path(wheels).is_dir():
+                raise InputError(Path(wheels), "the wheel folder does not exist")
+            root = Path(_abspath(self.env_root)) if self.env_root else preferences.setup_root(prefs)
+            root.mkdir(parents=True, exist_ok=True)
+            env_dir = root / f"env-{time.strftime('%Y%m%d-%H%M%S')}"
+            n = 1
+            while env_dir.exists():
+                env_dir, n = root / f"env-{time.strftime('%Y%m%d-%H%M%S')}-{n}", n + 1
+            cmd = [base, str(SETUP_SCRIPT), "--env", str(env_dir),
+                   "--requirements", str(preferences.CORE_REQUIREMENTS),
+                   "--project", str(preferences.EXTENSION_DIR)]  # fmt: skip
+            env = jobs.child_env()
+            if wheels:
+                cmd += ["--find-links", wheels]
+                # The wheel folder and nothing else: no pip configuration adds an index or links.
+                for key in ("PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_FIND_LINKS"):
+                    env.pop(key, None)
+                env["PIP_CONFIG_FILE"] = os.devnull
+            elif prefs.setup_index_url:
+                cmd += ["--extra-index-url", prefs.setup_index_url]
+            log = jobs.log_path_for(preferences.log_dir(prefs), "setup")
+            job = jobs.ProcessJob(cmd, log, label="set up reconstruction", env=env)
+
+            def on_done(j: jobs.Job) -> str:
+                python = venv_python(env_dir)
+                if not python.is_file():
+                    raise RuntimeError(f"{python}: the environment has no interpreter")
+                live = preferences.get_prefs()
+                if isinstance(live, preferences.PrefValues):
+                    return f"environment ready, but the add-on has no preferences to record it in: set 'Python for core' to {python}"
+                live.core_python_path = str(python)
+                if not runner.is_running("reconstruct"):  # superseded environments go
+                    for old in root.glob("env-*"):
+                        if old != env_dir and old.is_dir():
+                            shutil.rmtree(old, ignore_errors=True)
+                return f"reconstruction set up: 'Python for core' is {python}"
+
+            def on_end(j: jobs.Job) -> None:
+                if j.state != jobs.FINISHED:  # failed or cancelled: the previous one stays
+                    shutil.rmtree(env_dir, ignore_errors=True)
+
+            runner.start("setup", job, on_done=on_done, on_end=on_end)
+            return _finish_or_leave(self, "setup", self.mode, self.timeout)
+
+        return _run_reporting(self, run)
+
+
 class NS_OT_cancel_job(bpy.types.Operator):
     """Cancel a running background job (terminates its whole process group)"""
 
@@ -562,6 +747,7 @@ _classes = (
     NS_OT_render_dataset,
     NS_OT_render_selection,
     NS_OT_reconstruct,
+    NS_OT_setup_reconstruction,
     NS_OT_cancel_job,
     NS_OT_show_log,
     NS_OT_poll_jobs,

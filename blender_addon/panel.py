@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import bpy
 
-from . import props, runner
+from . import operators, preferences, props, runner
+from .operators import Prefixed
 
 _HAS_PROGRESS = "progress" in bpy.types.UILayout.bl_rna.functions  # UILayout.progress: 4.0+
 
 
-def _draw_job(layout: bpy.types.UILayout, context: bpy.types.Context, slot: str) -> None:
+def draw_job(layout: bpy.types.UILayout, context: bpy.types.Context, slot: str) -> None:
     items = getattr(context.window_manager, "neural_scenes_jobs", [])
     item = next((it for it in items if it.slot == slot), None)
     if item is None or not item.state:
@@ -43,6 +44,11 @@ class NS_PT_main(bpy.types.Panel):
 
     def draw(self, context: bpy.types.Context) -> None:
         self.layout.label(text="Import, render datasets, reconstruct")
+        # First run: say what is missing here, not only in the greyed buttons' tooltips.
+        prefs = preferences.get_prefs(context)
+        for blocker in (preferences.render_blocker(prefs), preferences.core_blocker(prefs)):
+            if blocker:
+                self.layout.label(text=blocker, icon="INFO")
 
 
 class _Sub:
@@ -85,10 +91,12 @@ class NS_PT_dataset(_Sub, bpy.types.Panel):
         col = layout.column()
         for k in props.dataset_props():
             col.prop(s, "ds_" + k)
-        op = col.operator("ns.render_dataset", icon="RENDER_STILL")
+        row = col.row()  # greyed until the settings can run; the tooltip says why
+        row.enabled = operators.dataset_settings_blocker(Prefixed(s, "ds_")) is None
+        op = row.operator("ns.render_dataset", icon="RENDER_STILL")
         props.copy_into(op, s, "ds_", props.dataset_props())
         op.mode = "ASYNC"
-        _draw_job(layout, context, "dataset")
+        draw_job(layout, context, "dataset")
 
         layout.separator()
         layout.label(text="Selected objects to a dataset instance")
@@ -96,11 +104,11 @@ class NS_PT_dataset(_Sub, bpy.types.Panel):
         for k in props.selection_props():
             col.prop(s, "sel_" + k)
         row = col.row()
-        row.enabled = bool(context.selected_objects)
+        row.enabled = operators.selection_settings_blocker(context, Prefixed(s, "sel_")) is None
         op = row.operator("ns.render_selection", icon="RESTRICT_RENDER_OFF")
         props.copy_into(op, s, "sel_", props.selection_props())
         op.mode = "ASYNC"
-        _draw_job(layout, context, "selection")
+        draw_job(layout, context, "selection")
 
 
 class NS_PT_reconstruct(_Sub, bpy.types.Panel):
@@ -118,18 +126,22 @@ class NS_PT_reconstruct(_Sub, bpy.types.Panel):
             if k == "selection_views" and s.rc_source != "SELECTION":
                 continue
             col.prop(s, "rc_" + k)
-        op = col.operator("ns.reconstruct", icon="MESH_MONKEY")
+        row = col.row()
+        row.enabled = operators.reconstruct_settings_blocker(context, Prefixed(s, "rc_")) is None
+        op = row.operator("ns.reconstruct", icon="MESH_MONKEY")
         props.copy_into(op, s, "rc_", props.reconstruct_props())
         props.copy_into(op, s, "imp_", props.import_option_props())
         op.mode = "ASYNC"
         # Poisson surfacing of the selected objects, which Blender lacks: SAP needs no checkpoint.
-        sap = col.operator("ns.reconstruct", text="Surface with SAP", icon="MOD_REMESH")
+        row = col.row()
+        row.enabled = operators.selection_blocker(context, "surface") is None
+        sap = row.operator("ns.reconstruct", text="Surface with SAP", icon="MOD_REMESH")
         props.copy_into(sap, s, "rc_", props.reconstruct_props())
         props.copy_into(sap, s, "imp_", props.import_option_props())
         sap.method, sap.source, sap.model, sap.checkpoint = "sap", "SELECTION", "", ""
         sap.selection_views = 0
         sap.mode = "ASYNC"
-        _draw_job(layout, context, "reconstruct")
+        draw_job(layout, context, "reconstruct")
 
 
 _classes = (NS_PT_main, NS_PT_import, NS_PT_dataset, NS_PT_reconstruct)

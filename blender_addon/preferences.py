@@ -1,4 +1,5 @@
-"""Add-on preferences: which Python runs the background jobs, where logs go.
+"""Add-on preferences: which Python runs the background jobs, where logs go, and "Set up
+reconstruction" (a venv with torch and core's requirements, made from Blender's own Python).
 
 The preferences are registered under the extension's *root* package name, which Blender decides
 (``bl_ext.user_default.neural_scenes`` for a user install, ``bl_ext.<repo>.neural_scenes`` from
@@ -10,6 +11,7 @@ migrations hit).
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
 import tempfile
@@ -23,9 +25,15 @@ from . import jobs
 #: The extension's root package (this package is ``<root>.blender_addon``).
 ADDON_ID: str = __package__.rpartition(".")[0] or __package__
 
-#: The extension's directory: holds ``datagen/`` and ``blender_addon/``. Put first on the
-#: children's PYTHONPATH so that ``-m datagen`` runs the copy that shipped with the add-on.
+#: The extension's directory: holds ``datagen/``, ``core/`` and ``blender_addon/``. Put first on
+#: the children's PYTHONPATH so that ``-m datagen`` / ``-m core`` run the copies that shipped
+#: with the add-on.
 EXTENSION_DIR = Path(__file__).resolve().parents[1]
+#: core's pinned requirements, shipped in the zip: what "Set up reconstruction" installs.
+CORE_REQUIREMENTS = EXTENSION_DIR / "requirements" / "core.txt"
+#: The top-level modules datagen's renderer imports that Blender does not ship (the extension's
+#: wheels, requirements/extension.txt; ``igl`` needs ``scipy`` at import).
+RENDER_MODULES = ("trimesh", "manifold3d", "igl", "OpenEXR", "scipy")
 
 
 class NS_AddonPreferences(bpy.types.AddonPreferences):
@@ -65,6 +73,41 @@ class NS_AddonPreferences(bpy.types.AddonPreferences):
         subtype="DIR_PATH",
         default="",
     )
+    setup_python: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Base Python",
+        description=(
+            "The Python 'Set up reconstruction' makes the environment with (python -m venv). "
+            "Empty: Blender's own Python"
+        ),
+        subtype="FILE_PATH",
+        default="",
+    )
+    setup_wheels: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Wheel folder",
+        description=(
+            "A folder of wheels to install from, offline (pip --no-index --find-links). "
+            "Empty: download from the package index"
+        ),
+        subtype="DIR_PATH",
+        default="",
+    )
+    setup_index_url: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Extra index",
+        description=(
+            "An extra package index for pip (--extra-index-url), e.g. PyTorch's CPU-only index "
+            "https://download.pytorch.org/whl/cpu on Linux. Ignored with a wheel folder"
+        ),
+        default="",
+    )
+    setup_dir: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Environments in",
+        description=(
+            "Folder that holds the environments 'Set up reconstruction' makes. Empty: the "
+            "extension's user folder (kept across extension updates)"
+        ),
+        subtype="DIR_PATH",
+        default="",
+    )
 
     def draw(self, context: bpy.types.Context) -> None:
         col = self.layout.column()
@@ -73,6 +116,17 @@ class NS_AddonPreferences(bpy.types.AddonPreferences):
         col.prop(self, "project_root")
         col.prop(self, "log_dir")
         col.label(text=f"Effective datagen command: {' '.join(datagen_launcher(self)[:3])} ...")
+        box = self.layout.box()
+        box.label(
+            text="Reconstruction: torch and core's requirements, in an environment of their own"
+        )
+        box.prop(self, "setup_python")
+        box.prop(self, "setup_wheels")
+        box.prop(self, "setup_index_url")
+        box.prop(self, "setup_dir")
+        box.label(text=reconstruction_status(self), icon="INFO")
+        box.operator("ns.setup_reconstruction", icon="CONSOLE")
+        draw_job(box, context, "setup")
 
 
 @dataclass
@@ -83,6 +137,10 @@ class PrefValues:
     core_python_path: str = ""
     project_root: str = ""
     log_dir: str = ""
+    setup_python: str = ""
+    setup_wheels: str = ""
+    setup_index_url: str = ""
+    setup_dir: str = ""
 
 
 def get_prefs(context: bpy.types.Context | None = None) -> NS_AddonPreferences | PrefValues:
@@ -139,18 +197,106 @@ def core_python(prefs: NS_AddonPreferences | PrefValues | None = None) -> str | 
     return None
 
 
+def extension_site_packages() -> Path | None:
+    """The site-packages Blender installed the extensions' wheels into
+    (``<user extensions>/.local/lib/pythonX.Y/site-packages``, which Blender appends to its own
+    ``sys.path``), or None when there is none."""
+    try:
+        base = bpy.utils.user_resource("EXTENSIONS")
+    except (AttributeError, TypeError, ValueError):  # older than 4.2: no extensions
+        return None
+    v = sys.version_info
+    path = Path(base) / ".local" / "lib" / f"python{v.major}.{v.minor}" / "site-packages"
+    return path if path.is_dir() else None
+
+
 def child_pythonpath(
     prefs: NS_AddonPreferences | PrefValues | None = None, for_core: bool = False
 ) -> list[str]:
     """PYTHONPATH entries for children. datagen jobs: the extension first, so ``-m datagen`` is
-    the copy that shipped with this add-on. core jobs: the checkout first (core and the datagen
-    it was written against), then the extension."""
+    the copy that shipped with this add-on, then the extension's wheels (trimesh, OpenEXR, ...:
+    a child Blender or bpy Python does not have them otherwise). core jobs: the checkout first
+    when one is set (an override: the zip carries core), then the extension; not the wheels, as
+    core's own environment has its versions of them."""
     prefs = prefs or get_prefs()
     paths = [str(EXTENSION_DIR)]
+    if not for_core and (site := extension_site_packages()) is not None:
+        paths.append(str(site))
     if prefs.project_root:
         root = _abs(prefs.project_root)
         paths = [root, *paths] if for_core else [*paths, root]
     return paths
+
+
+def missing_render_modules() -> list[str]:
+    """Which of :data:`RENDER_MODULES` this Blender cannot import (the extension's wheels are
+    on its ``sys.path`` once installed). Looks without importing."""
+    return [m for m in RENDER_MODULES if importlib.util.find_spec(m) is None]
+
+
+def render_blocker(prefs: NS_AddonPreferences | PrefValues | None = None) -> str | None:
+    """Why datagen's render cannot run yet (None when it can)."""
+    prefs = prefs or get_prefs()
+    if prefs.python_path:
+        exe = _abs(prefs.python_path)
+        if not os.access(exe, os.X_OK) or os.path.isdir(exe):
+            return f"'Python for datagen' ({exe}) is not an executable file: fix it in the add-on's preferences"
+        return None
+    missing = missing_render_modules()
+    if missing:
+        return (
+            f"This Blender cannot import {', '.join(missing)}: install the extension zip built "
+            "for this platform (it carries them as wheels), or set 'Python for datagen'"
+        )
+    return None
+
+
+def core_blocker(prefs: NS_AddonPreferences | PrefValues | None = None) -> str | None:
+    """Why a reconstruction cannot run yet (None when it can): no interpreter with torch."""
+    prefs = prefs or get_prefs()
+    python = core_python(prefs)
+    hint = "use 'Set up reconstruction' in the add-on's preferences (or set 'Python for core')"
+    if python is None:
+        return f"Reconstruction needs a Python with torch: {hint}"
+    if python == sys.executable and not prefs.core_python_path and not prefs.python_path:
+        if importlib.util.find_spec("torch") is None:
+            return f"This Python ({python}) has no torch: {hint}"
+        return None
+    if not os.access(python, os.X_OK) or os.path.isdir(python):
+        return f"The Python for core ({python}) is not an executable file: {hint}"
+    return None
+
+
+def reconstruction_status(prefs: NS_AddonPreferences | PrefValues | None = None) -> str:
+    """One line for the preferences: which interpreter reconstructions use, or why none."""
+    prefs = prefs or get_prefs()
+    blocker = core_blocker(prefs)
+    return blocker if blocker is not None else f"Reconstructions run with {core_python(prefs)}"
+
+
+def setup_base_python(prefs: NS_AddonPreferences | PrefValues | None = None) -> str:
+    """The Python 'Set up reconstruction' makes the venv with: the preference, else this one
+    (Blender's bundled Python, or the bpy module's)."""
+    prefs = prefs or get_prefs()
+    return _abs(prefs.setup_python) if prefs.setup_python else sys.executable
+
+
+def setup_root(prefs: NS_AddonPreferences | PrefValues | None = None) -> Path:
+    """The folder that holds the reconstruction environments (``env-<time>/``)."""
+    prefs = prefs or get_prefs()
+    if prefs.setup_dir:
+        return Path(_abs(prefs.setup_dir))
+    try:
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path="core-env", create=True))
+    except (ValueError, AttributeError, TypeError):  # not loaded as an extension
+        return Path(tempfile.gettempdir()) / "neural_scenes_core_env"
+
+
+def draw_job(layout: bpy.types.UILayout, context: bpy.types.Context, slot: str) -> None:
+    """The job box of ``slot`` (progress, Cancel, Log); the panel's is the same."""
+    from . import panel
+
+    panel.draw_job(layout, context, slot)
 
 
 def log_dir(prefs: NS_AddonPreferences | PrefValues | None = None) -> Path:

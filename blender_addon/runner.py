@@ -17,7 +17,7 @@ import bpy
 
 from . import jobs
 
-SLOTS = ("dataset", "selection", "reconstruct")
+SLOTS = ("dataset", "selection", "reconstruct", "setup")
 TICK_SECONDS = 0.25
 
 #: on_done callbacks return a message for the UI (or raise: the message becomes an error).

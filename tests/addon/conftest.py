@@ -24,19 +24,39 @@ MODULE = f"bl_ext.user_default.{EXT_ID}"
 
 
 @pytest.fixture(scope="session")
-def extension_zip(tmp_path_factory) -> Path:
+def platform_zips(tmp_path_factory) -> dict[str, Path]:
+    """The extension as users get it: the wheels the manifest lists fetched (pip, cached: no
+    network on a rerun), the manifest validated, one zip per platform built by Blender's tool
+    (``--split-platforms``), as scripts/build_extension.sh does. ``{platform: zip}``."""
     out = tmp_path_factory.mktemp("ext")
+    fetch = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "extension_wheels.py"), "fetch"],
+        capture_output=True,
+        text=True,
+    )
+    assert fetch.returncode == 0, fetch.stdout + fetch.stderr
     tool = [sys.executable, str(ROOT / "scripts" / "blender_ext.py")]
     v = subprocess.run([*tool, "validate", str(ROOT)], capture_output=True, text=True)
     assert v.returncode == 0, v.stdout + v.stderr
     b = subprocess.run(
-        [*tool, "build", "--source-dir", str(ROOT), "--output-dir", str(out)],
+        [*tool, "build", "--source-dir", str(ROOT), "--output-dir", str(out), "--split-platforms"],
         capture_output=True,
         text=True,
     )
     assert b.returncode == 0, b.stdout + b.stderr
-    (zip_path,) = out.glob("*.zip")
-    return zip_path
+    zips = {z.stem.rsplit("-", 1)[1].replace("_", "-"): z for z in out.glob("*.zip")}
+    assert sorted(zips) == sorted(PLATFORMS), sorted(zips)
+    return zips
+
+
+#: The platforms the manifest builds for.
+PLATFORMS = ("linux-x64", "windows-x64", "macos-arm64", "macos-x64")
+
+
+@pytest.fixture(scope="session")
+def extension_zip(platform_zips: dict[str, Path]) -> Path:
+    """The zip for this machine (Linux x86-64), with its wheels."""
+    return platform_zips["linux-x64"]
 
 
 @pytest.fixture(scope="session")
@@ -79,7 +99,8 @@ def addon_prefs(addon: ModuleType):
     import bpy
 
     prefs = bpy.context.preferences.addons[MODULE].preferences
-    keys = ("python_path", "core_python_path", "project_root", "log_dir")
+    keys = ("python_path", "core_python_path", "project_root", "log_dir", "setup_python", "setup_wheels",
+            "setup_index_url", "setup_dir")  # fmt: skip
     saved = {k: getattr(prefs, k) for k in keys}
     yield prefs
     for k, v in saved.items():

@@ -93,22 +93,13 @@ def test_job_box_shows_progress_and_cancel(addon, tmp_path) -> None:
 def test_preferences_draw(addon) -> None:
     prefs = bpy.context.preferences.addons["bl_ext.user_default.neural_scenes"].preferences
     log: list = []
+    keys = ("python_path", "core_python_path", "project_root", "log_dir", "setup_python",
+            "setup_wheels", "setup_index_url", "setup_dir")  # fmt: skip
     type(prefs).draw(
-        SimpleNamespace(
-            layout=Layout(log),
-            **{
-                k: getattr(prefs, k)
-                for k in ("python_path", "core_python_path", "project_root", "log_dir")
-            },
-        ),
-        bpy.context,
+        SimpleNamespace(layout=Layout(log), **{k: getattr(prefs, k) for k in keys}), bpy.context
     )
-    assert [x[1] for x in log if x[0] == "prop"] == [
-        "python_path",
-        "core_python_path",
-        "project_root",
-        "log_dir",
-    ]
+    assert [x[1] for x in log if x[0] == "prop"] == list(keys)
+    assert ("operator", "ns.setup_reconstruction") in log
 
 
 def test_interpreter_resolution(addon) -> None:
@@ -135,9 +126,15 @@ def test_interpreter_resolution(addon) -> None:
     assert launcher[launcher.index("--python") + 1].endswith("datagen/blender/entry.py")
     assert prefs.core_python(P(python_path="/opt/blender-4.5/blender")) == sys.executable
     # children find the extension's datagen first; core jobs the checkout first
+    # (and the extension's wheels, which Blender installed; core jobs not: core's environment
+    # has its own versions)
     ext = str(prefs.EXTENSION_DIR)
-    assert prefs.child_pythonpath(P(project_root="/repo")) == [ext, "/repo"]
+    site = prefs.extension_site_packages()
+    assert site is not None and (site / "trimesh").is_dir() and (site / "scipy").is_dir()
+    assert str(site) in sys.path  # Blender put it there when it installed the wheels
+    assert prefs.child_pythonpath(P(project_root="/repo")) == [ext, str(site), "/repo"]
     assert prefs.child_pythonpath(P(project_root="/repo"), for_core=True) == ["/repo", ext]
+    assert prefs.child_pythonpath(P(), for_core=True) == [ext]  # the zip carries core
     # the real preferences are found under the extension's package name
     assert isinstance(prefs.get_prefs(), prefs.NS_AddonPreferences)
     assert prefs.ADDON_ID == "bl_ext.user_default.neural_scenes"
