@@ -310,9 +310,24 @@ class NS_OT_render_dataset(bpy.types.Operator):
                 samples=self.samples,
             )
             env = jobs.child_env(preferences.child_pythonpath(prefs))
+            # The child's Blender gets extensions of its own (none): datagen resets it to factory
+            # settings, and Blender then syncs the extensions' wheels to that state, which in
+            # the shared folder would delete this add-on's wheels (those it runs with, on
+            # PYTHONPATH) from under the user's Blender.
+            scratch = make_temp_dir(None, "ns-child-extensions-")
+            env["BLENDER_USER_EXTENSIONS"] = str(scratch)
             log = jobs.log_path_for(preferences.log_dir(prefs), "dataset")
-            job = jobs.ProcessJob(cmd, log, label="render dataset", env=env)
-            runner.start("dataset", job, on_done=lambda j: f"dataset written to {out}")
+            try:
+                job = jobs.ProcessJob(cmd, log, label="render dataset", env=env)
+            except BaseException:
+                shutil.rmtree(scratch, ignore_errors=True)
+                raise
+            runner.start(
+                "dataset",
+                job,
+                on_done=lambda j: f"dataset written to {out}",
+                on_end=lambda j: shutil.rmtree(scratch, ignore_errors=True),
+            )
             return _finish_or_leave(self, "dataset", self.mode, self.timeout)
 
         return _run_reporting(self, run)
