@@ -4,12 +4,13 @@ Render: the same job rendered by ``python -m datagen render`` with 1 and 2 worke
 ``--ray --workers 1`` and ``--ray --workers 2`` (a local Ray started for each run), each into a
 fresh folder, in this one process's run so the machine's load is shared alike. Printed: wall
 time, views/s, Ray's start-up (``init_s`` from the manifest's run entry), and the Ray overhead
-per run besides start-up: Ray wall - init_s - local wall; and Ray's cost per task, from a run
+per run besides start-up: Ray wall - init_s - local wall. Then Ray's cost per task, from a run
 with one instance per task on one slot: its wall time less Ray's start-up and less the seconds
-the tasks spent in their own bodies (``task_body_s``; each starts its Blender, as the local path
-with ``--restart-every 1`` does per instance, also timed), divided by the tasks: per-run costs
-are in it, so it is an upper bound, measured within that one run. Both against the time of a shard at the default
-shard size (50 instances) extrapolated from the local per-instance time.
+in which a task body ran (``task_busy_s``, the union of their spans; each body starts its own
+Blender, as the local path with ``--restart-every 1``, timed beside it, does per instance),
+divided by the tasks. Per-run costs are in it, so it is an upper bound, measured within that
+one run, and set against a shard at the default size (50 instances) at the local per-instance
+time.
 
 DDP: ``python -m core train onet`` for K iterations on a synthetic dataset (the tests' analytic
 shapes), 1 process with batch B against ``torchrun --nproc-per-node 2`` with batch B each
@@ -178,11 +179,11 @@ def bench_per_task(args: argparse.Namespace, tmp: Path, job: list[str], local_al
     # One slot, so the tasks ran one after another: what the run spent outside Ray's start-up
     # and outside the task bodies (each body starts its own Blender, as the local run with
     # --restart-every 1 does per instance) is Ray's own cost, per-run costs included.
-    ray_cost = ray1["wall"] - ray1["ray"]["init_s"] - ray1["ray"]["task_body_s"]
+    ray_cost = ray1["wall"] - ray1["ray"]["init_s"] - ray1["ray"]["task_busy_s"]
     per_task = ray_cost / max(1, n)
     print(
         f"  one instance per task, 1 slot: ray {ray1['wall']:.1f} s ({n} tasks; Ray start-up "
-        f"{ray1['ray']['init_s']:.1f} s, task bodies {ray1['ray']['task_body_s']:.1f} s) against "
+        f"{ray1['ray']['init_s']:.1f} s, task bodies busy {ray1['ray']['task_busy_s']:.1f} s) against "
         f"local with --restart-every 1 {local1['run_wall']:.1f} s; Ray's own cost "
         f"{ray_cost:.1f} s = {per_task:.2f} s per task (per-run costs included) = "
         f"{100 * per_task / shard_s:.2f} % of a 50-instance shard ({shard_s:.0f} s here)",

@@ -102,7 +102,7 @@ def render_shard(
     Raises :class:`WorkerCrashed` when the worker dies mid-instance (the task is retried)."""
     from .workers import WorkerPool
 
-    t0 = time.monotonic()
+    t0, start = time.monotonic(), time.time()  # wall clock: the driver compares tasks' spans
     root = Path(out)
     todo = [p for p in instances if not (root / p.class_name / p.id.split("/")[1]).is_dir()]
     buffer: list[tuple[Any, ...]] = []
@@ -150,6 +150,7 @@ def render_shard(
         "rendered": len(todo),
         "pid": os.getpid(),
         "body_s": time.monotonic() - t0,
+        "span": (start, time.time()),
     }
 
 
@@ -172,8 +173,9 @@ def render_with_ray(
     Returns ``{"address", "tasks", "crashes", "worker_starts", "nodes", "node_addresses",
     "gpus_per_task", "init_s", "task_body_s"}`` (crashes: tries of tasks that lost their
     Blender process, each retried by Ray; init_s: seconds to start or join Ray; task_body_s:
-    seconds the successful tasks spent in their own body, Blender's start included, summed:
-    the run's wall time less init_s and this is what Ray itself cost)."""
+    seconds the successful tasks spent in their own body, Blender's start included, summed;
+    task_busy_s: the seconds in which at least one task body ran: the run's wall time less
+    init_s and task_busy_s is what Ray itself cost the run)."""
     ray = _import_ray()
     started = False
     t0 = time.monotonic()
@@ -215,6 +217,7 @@ def render_with_ray(
         "init_s": round(time.monotonic() - t0, 3),
         "task_body_s": 0.0,
     }
+    spans: list[tuple[float, float]] = []
     try:
         cpus = float(ray.cluster_resources().get("CPU", 1))
         slots = max(1, int(cpus // max(options.cpus_per_task, 1e-9)))
@@ -271,7 +274,9 @@ def render_with_ray(
             for ref in ready:
                 part = refs.pop(ref)
                 try:
-                    stats["task_body_s"] += ray.get(ref)["body_s"]
+                    result = ray.get(ref)
+                    stats["task_body_s"] += result["body_s"]
+                    spans.append(tuple(result["span"]))
                 except Exception as e:  # every try failed (crashes, a lost node)
                     text = str(e).strip().splitlines()
                     error = f"ray task failed after {MAX_RETRIES + 1} tries: {text[-1] if text else type(e).__name__}"
@@ -296,7 +301,18 @@ def render_with_ray(
         if started:
             ray.shutdown()
     stats["task_body_s"] = round(stats["task_body_s"], 3)
+    stats["task_busy_s"] = round(_union_length(spans), 3)
     return stats
+
+
+def _union_length(spans: list[tuple[float, float]]) -> float:
+    """Seconds covered by at least one of the (start, end) spans."""
+    total, reach = 0.0, float("-inf")
+    for a, b in sorted(spans):
+        if b > reach:
+            total += b - max(a, reach)
+            reach = b
+    return total
 
 
 def _complete(out: Path, inst: PlannedInstance) -> bool:
