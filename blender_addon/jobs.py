@@ -369,8 +369,9 @@ def child_env(
 ) -> dict[str, str]:
     """Environment for a child: ``pythonpath`` entries first on PYTHONPATH (so ``-m datagen``
     resolves to the extension's own copy), unbuffered output (progress arrives as it happens),
-    no user site-packages (a ``~/.local`` numpy must not shadow Blender's) and the protocol
-    flag."""
+    no user site-packages (a ``~/.local`` numpy must not shadow Blender's), no working
+    directory on ``sys.path`` (``PYTHONSAFEPATH``: a ``core/`` or ``datagen/`` folder where Blender
+    was started must not shadow the extension's) and the protocol flag."""
     env = dict(os.environ if base is None else base)
     parts = [str(p) for p in pythonpath]
     if env.get("PYTHONPATH"):
@@ -379,6 +380,7 @@ def child_env(
         env["PYTHONPATH"] = os.pathsep.join(parts)
     env["PYTHONUNBUFFERED"] = "1"
     env["PYTHONNOUSERSITE"] = "1"
+    env["PYTHONSAFEPATH"] = "1"
     env[PROTOCOL_ENV] = PROTOCOL_VERSION
     return env
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -114,6 +115,7 @@ def setup(args: argparse.Namespace) -> Path:
         cmd += ["--no-index", "--find-links", str(args.find_links)]
     elif args.extra_index_url:
         cmd += ["--extra-index-url", args.extra_index_url]
+    _say(f"$ {shlex.join(cmd)}")  # the log says exactly what pip was asked
     status, out = _run_streaming(cmd)
     if status != 0:
         raise RuntimeError(f"{args.requirements}: {explain_pip_failure(out, args.find_links)}")

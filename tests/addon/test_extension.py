@@ -119,3 +119,22 @@ def test_install_enable_panel_disable(extension_zip: Path) -> None:
     for name in OPERATORS:
         assert not hasattr(bpy.types, name), f"{name} still registered after disable"
     assert not hasattr(bpy.types.Scene, "neural_scenes")
+
+
+def test_wheel_and_core_pins_are_main_txt_pins() -> None:
+    """requirements/extension.txt (the zip's wheels) and core.txt ("Set up reconstruction") pin
+    exactly the versions requirements/main.txt pins: one set of versions across the project."""
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    sys.path.insert(0, str(root / "scripts"))
+    try:
+        import extension_wheels as ew
+    finally:
+        sys.path.pop(0)
+    main = ew.read_pins(root / "requirements" / "main.txt")
+    for name in ("extension.txt", "core.txt"):
+        pins = ew.read_pins(root / "requirements" / name)
+        assert pins and {k: main.get(k) for k in pins} == pins, name
+    # numpy is Blender's: never a wheel of the extension
+    assert "numpy" not in ew.read_pins(root / "requirements" / "extension.txt")
