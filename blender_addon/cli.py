@@ -1,7 +1,7 @@
 """Command line for headless use with the ``bpy`` module: run this file by path.
 
     python blender_addon/cli.py export-scene BUNDLE [BUNDLE ...] --blend S.blend --png S.png
-    python blender_addon/cli.py --zip build/neural_scenes-0.1.0.zip export-scene ...
+    python blender_addon/cli.py --zip build/neural_scenes-0.1.0-linux_x64.zip export-scene ...
 
 Without ``--zip`` the add-on is loaded from the source tree this file is in (a checkout or an
 installed extension folder) as the package ``neural_scenes``. With ``--zip`` the built extension is

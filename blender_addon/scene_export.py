@@ -29,7 +29,7 @@ Command line (documented in docs/ADDON.md), with a Python that has the ``bpy`` m
 
     .venv/bin/python blender_addon/cli.py export-scene BUNDLE [BUNDLE ...] \\
         --blend out/scene.blend --png out/scene.png [--layout row|stack] [--no-ground-truth] \\
-        [--zip build/neural_scenes-0.1.0.zip]
+        [--zip build/neural_scenes-0.1.0-linux_x64.zip]
 
 or, in a script that already installed/enabled the extension::
 

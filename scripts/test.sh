@@ -31,10 +31,13 @@ bpy_datagen=(tests/datagen/test_blender_camera.py tests/datagen/test_cli.py
              tests/datagen/test_render.py)
 # The whole render -> train -> reconstruct -> import pipeline (test_real_pipeline) runs once, on
 # bpy 4.5: with bpy 5.0 its parts run in the datagen tests above and the add-on's operator tests.
+# "Set up reconstruction" building a torch venv (about a minute of pip) likewise runs on bpy 4.5
+# only; the stock-Blender test runs on both (each with a bare venv of its own bpy, under build/).
 # The bpy 5.0 venv has no torch; add-on tests that launch `python -m core` use the main venv's.
 NS_TORCH_PYTHON="$root/.venv/bin/python" \
   run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q "${bpy_datagen[@]}" tests/addon \
-  --deselect tests/addon/test_real_pipeline.py::test_render_train_reconstruct_import "$@"
+  --deselect tests/addon/test_real_pipeline.py::test_render_train_reconstruct_import \
+  --deselect tests/addon/test_setup_reconstruction.py::test_setup_builds_core_and_reconstruct_runs_it "$@"
 run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
 run "ruff" .venv/bin/ruff check .
 run "ruff format" .venv/bin/ruff format --check .
