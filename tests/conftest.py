@@ -17,6 +17,13 @@ _home = tempfile.mkdtemp(prefix="ns-test-home-")
 os.environ["HOME"] = _home
 os.environ["BLENDER_USER_RESOURCES"] = os.path.join(_home, "blender")
 
+# Property-based tests draw the same examples on every run (a failure reproduces by rerunning),
+# and keep no example database between runs.
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("project", derandomize=True, database=None)
+_hypothesis_settings.load_profile("project")
+
 
 # ------------------------------------------------------------------------------------------------
 # Skips are failures, except the ones declared here with their reason. A suite whose venv cannot
