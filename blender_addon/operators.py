@@ -578,7 +578,7 @@ class NS_OT_reconstruct(bpy.types.Operator):
 class NS_OT_setup_reconstruction(bpy.types.Operator):
     """Make a Python environment for reconstruction: a venv (made with Blender's own Python
     unless another is named) holding torch and core's pinned requirements, checked by running
-    python -m core --help, then recorded as 'Python for core'. Takes minutes and about 1.5 GB"""
+    python -m core --help, then recorded as 'Python for core'. Takes minutes and about 1.3 GB"""
 
     bl_idname = "ns.setup_reconstruction"
     bl_label = "Set up reconstruction"

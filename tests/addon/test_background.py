@@ -262,6 +262,9 @@ def test_reconstruct_from_the_selection_cleans_up_on_failure_and_cancel(addon, r
 
 
 def test_reconstruct_refuses_a_missing_checkpoint(addon, addon_prefs, tmp_path: Path) -> None:
+    # An interpreter is configured (the bpy 5.0 venv has no torch: without one, Reconstruct's poll
+    # refuses first, saying so); the checkpoint is what is wrong here.
+    addon_prefs.core_python_path = sys.executable
     with pytest.raises(RuntimeError, match=r"nope\.pt: checkpoint file is missing"):
         bpy.ops.ns.reconstruct(
             checkpoint=str(tmp_path / "nope.pt"), dataset=str(tmp_path), instance="a/b", mode="WAIT"
