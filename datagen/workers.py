@@ -66,7 +66,10 @@ def worker_command(python: str | None = None) -> list[str]:
     With ``python`` (an interpreter that has the ``bpy`` module) or outside Blender:
     ``python -m datagen.blender.worker``. Inside a Blender executable (bpy already loaded and
     ``bpy.app.binary_path`` set) the bundled interpreter cannot import bpy, so workers are further
-    Blenders running the entry script in worker mode.
+    Blenders running the entry script in worker mode, with ``--python-use-system-env`` so that
+    their Python reads the PYTHONPATH :func:`worker_env` gives them (this package's folder, and
+    the Blender extension's wheels when the add-on started the run: ``--factory-startup`` loads
+    no extensions, so Blender would not add those itself).
     """
     pkg = Path(__file__).resolve().parent.name
     if python is None and inside_blender():
@@ -75,6 +78,7 @@ def worker_command(python: str | None = None) -> list[str]:
             sys.modules["bpy"].app.binary_path,
             "--background",
             "--factory-startup",
+            "--python-use-system-env",
             "--python-exit-code",
             "1",
             "--python",

@@ -9,7 +9,8 @@ Python that has it:
 
 - ``render`` with one worker (the default) renders in this process: there is no worker
   subprocess and ``--restart-every`` has no effect. With ``--workers W > 1`` the workers are
-  further Blenders, ``<this blender> --background --factory-startup --python entry.py -- --worker``.
+  further Blenders, ``<this blender> --background --factory-startup --python-use-system-env --python entry.py
+  -- --worker``.
 - ``-- --worker`` makes this process a worker (the protocol of :mod:`datagen.blender.worker`).
 
 The exit status is the command's (0, 1 data error, 2 bad arguments, 130 interrupted), passed to
