@@ -4,9 +4,14 @@
    for the published network sizes and the CPU-sized ones, batch 4, same run.
 2. Rendering one 128^2 view (16,384 rays), published and CPU sizes.
 3. Single-scene mode on one instance of a dataset: held-out PSNR at 64^2 after each CPU budget
-   (the floor: 25 dB within 20 minutes on 2 cores), through ``python -m core train srn``.
+   (the floor: 25 dB within 20 minutes on 2 cores), from one run of ``python -m core train
+   srn`` as long as the largest budget, validated every 100 iterations.
 
-    .venv/bin/python bench/bench_srn.py [DATASET] [--instance ID] [--budgets 300 1200]
+    .venv/bin/python bench/bench_srn.py [DATASET] [--instance ID] [--budgets 300 1200] [--lr 1e-4]
+    # the floor's object: one plain-material mug, 24 views (every 8th held out: 3)
+    .venv/bin/python -m datagen render out/srn-mug --classes mug --instances 1 --views 24 \
+        --texture none --seed 3
+    .venv/bin/python -u bench/bench_srn.py out/srn-mug --skip-rates --budgets 300 600 1200
 """
 
 from __future__ import annotations
@@ -77,7 +82,9 @@ def render_seconds(m: SRNModelConfig, pixels: int = 128 * 128) -> float:
     return time.perf_counter() - t0
 
 
-def single_scene(dataset: str, instance: str | None, budgets: list[float]) -> None:
+def single_scene(dataset: str, instance: str | None, budgets: list[float], lr: float) -> None:
+    """One training run of max(budgets) CPU seconds; for each budget, the best held-out PSNR
+    among the validations whose training time (the log's ``time``) fits in it."""
     from core.cli import main as core_main
     from datagen.dataset import Dataset
 
@@ -86,20 +93,29 @@ def single_scene(dataset: str, instance: str | None, budgets: list[float]) -> No
     with tempfile.TemporaryDirectory(prefix="ns-bench-srn-") as tmp:
         one = Path(tmp) / "one"
         _one_instance_dataset(src, iid, one)
-        print(f"\n## Single scene ({iid}, held-out views at 64^2, CPU-sized network)\n")
-        print("| CPU budget (s) | iterations | best held-out PSNR (dB) |\n|---:|---:|---:|")
-        for budget in budgets:
-            out = Path(tmp) / f"run-{int(budget)}"
-            argv = [
-                "train", "srn", "--dataset", str(one), "--out", str(out), "--model.single-scene",
-                "--iterations", "1000000", "--max-seconds", str(budget), "--validate-every", "100",
-                "--lr", "1e-4", "--no-progress-bar", "--threads", "2", *CPU_FLAGS,
-            ]  # fmt: skip
-            core_main(argv)
-            log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
-            psnrs = [r["val_psnr"] for r in log if "val_psnr" in r]
-            its = max(r["iteration"] for r in log)
-            print(f"| {budget:.0f} | {its} | {max(psnrs) if psnrs else float('nan'):.2f} |")
+        out = Path(tmp) / "run"
+        argv = [
+            "train", "srn", "--dataset", str(one), "--out", str(out), "--model.single-scene",
+            "--iterations", "1000000", "--max-seconds", str(max(budgets)), "--validate-every",
+            "100", "--lr", str(lr), "--no-progress-bar", "--threads", "2", *CPU_FLAGS,
+        ]  # fmt: skip
+        core_main(argv)
+        log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+        vals = [(r["time"], r["iteration"], r["val_psnr"]) for r in log if "val_psnr" in r]
+        print(
+            f"\n## Single scene ({iid} of {dataset}, held-out views at 64^2, CPU-sized network, "
+            f"lr {lr})\n"
+        )
+        print("| CPU budget (s) | iterations | best held-out PSNR (dB) | floor |")
+        print("|---:|---:|---:|---|")
+        for budget in sorted(budgets):
+            fit = [v for v in vals if v[0] <= budget]
+            its = max((v[1] for v in fit), default=0)
+            best = max((v[2] for v in fit), default=float("nan"))
+            floor = ("holds" if best >= 25.0 else "MISSED") if budget >= 1200 else ""
+            print(f"| {budget:.0f} | {its} | {best:.2f} | {floor} |")
+        print("\nvalidations (training seconds, iteration, PSNR):")
+        print(", ".join(f"{t:.0f} s / {i}: {v:.2f}" for t, i, v in vals))
 
 
 def _one_instance_dataset(src, iid: str, root: Path) -> None:
@@ -123,18 +139,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dataset", nargs="?", default=str(ROOT / "out" / "demo" / "dataset"))
     p.add_argument("--instance")
     p.add_argument("--budgets", type=float, nargs="*", default=[300.0, 1200.0])
+    p.add_argument("--lr", type=float, default=1e-4, help="single-scene learning rate")
+    p.add_argument("--skip-rates", action="store_true", help="only the single-scene run")
     args = p.parse_args(argv)
     torch.set_num_threads(2)
     print(f"# bench_srn: torch threads {torch.get_num_threads()}; versions {versions()}\n")
-    print(
-        "| network | train it/s, 64^2 rays x 4 | train it/s, 128^2 rays x 4 | render 128^2 view (s) |"
-    )
-    print("|---|---:|---:|---:|")
-    for name, m in SIZES.items():
-        r64, r128 = step_rate(m, 64 * 64), step_rate(m, 128 * 128, steps=2)
-        print(f"| {name} | {r64:.3f} | {r128:.3f} | {render_seconds(m):.2f} |")
+    if not args.skip_rates:
+        print(
+            "| network | train it/s, 64^2 rays x 4 | train it/s, 128^2 rays x 4 | "
+            "render 128^2 view (s) |"
+        )
+        print("|---|---:|---:|---:|")
+        for name, m in SIZES.items():
+            r64, r128 = step_rate(m, 64 * 64), step_rate(m, 128 * 128, steps=2)
+            print(f"| {name} | {r64:.3f} | {r128:.3f} | {render_seconds(m):.2f} |")
     if args.budgets and Path(args.dataset).is_dir():
-        single_scene(args.dataset, args.instance, args.budgets)
+        single_scene(args.dataset, args.instance, args.budgets, args.lr)
     return 0
 
 
