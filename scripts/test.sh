@@ -22,22 +22,32 @@ run() {  # run LABEL CMD...
   if [ $rc -ne 0 ]; then echo "=== FAILED ($rc): $*"; status=1; fi
 }
 run "Blender side, bpy 4.5" .venv/bin/python -m pytest -q tests/datagen tests/addon "$@"
-# bpy 5.0 (API-change coverage) runs every test that drives Blender: the add-on and the datagen
-# modules that render, build scenes or run Blender workers. The datagen tests that never touch
-# bpy (numpy-only formats, conventions, shapes, supervision; the same numpy pin in both venvs)
-# ran above and would only repeat themselves.
+# bpy 5.0 (API-change coverage) runs the tests whose subject is Blender's API: rendering and
+# cameras, the entry script, the extension's install, panel, importers, scene export, operators
+# and bad input in the scene. The tests that never touch bpy (numpy-only formats, conventions,
+# shapes, supervision; the coordinator's worker/resume logic of test_pipeline; the add-on's job
+# runner in test_jobs) ran above with the same numpy pin and would only repeat themselves.
 bpy_datagen=(tests/datagen/test_blender_camera.py tests/datagen/test_cli.py
-             tests/datagen/test_leftovers.py tests/datagen/test_pipeline.py
-             tests/datagen/test_render.py)
-# The whole render -> train -> reconstruct -> import pipeline (test_real_pipeline) runs once, on
-# bpy 4.5: with bpy 5.0 its parts run in the datagen tests above and the add-on's operator tests.
-# "Set up reconstruction" building a torch venv (about a minute of pip) likewise runs on bpy 4.5
-# only; the stock-Blender test runs on both (each with a bare venv of its own bpy, under build/).
+             tests/datagen/test_leftovers.py tests/datagen/test_render.py)
+bpy_addon=(tests/addon/test_background.py tests/addon/test_bad_input.py
+           tests/addon/test_blender_python.py tests/addon/test_extension.py
+           tests/addon/test_import.py tests/addon/test_panel.py tests/addon/test_scene_export.py
+           tests/addon/test_stock_blender.py tests/addon/test_untrusted_input.py)
+# Run once, on bpy 4.5: the whole render -> train -> reconstruct -> import pipeline
+# (test_real_pipeline; with bpy 5.0 its parts run in the tests above), "Set up reconstruction"
+# (about a minute of pip building a torch venv, and its failure path: Blender is only the
+# launcher there), and the operator tests whose extra work is core's, not Blender's (the
+# selection reconstructed by a trained ONet, by the shipped ConvONet, a vertex cloud surfaced:
+# the selection's export and the import of the result run in the other operator tests; a
+# --deselect is a node-id prefix, so the selection's clean-up-on-failure test goes with the first).
+# The stock-Blender test runs on both (each with a bare venv of its own bpy, under build/).
 # The bpy 5.0 venv has no torch; add-on tests that launch `python -m core` use the main venv's.
+bg=tests/addon/test_background.py
 NS_TORCH_PYTHON="$root/.venv/bin/python" \
-  run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q "${bpy_datagen[@]}" tests/addon \
-  --deselect tests/addon/test_real_pipeline.py::test_render_train_reconstruct_import \
-  --deselect tests/addon/test_setup_reconstruction.py::test_setup_builds_core_and_reconstruct_runs_it "$@"
+  run "Blender side, bpy 5.0" .venv-bpy5/bin/python -m pytest -q "${bpy_datagen[@]}" "${bpy_addon[@]}" \
+  --deselect "$bg::test_reconstruct_from_the_selection" \
+  --deselect "$bg::test_reconstruct_the_selection_with_the_shipped_convonet" \
+  --deselect "$bg::test_surface_a_vertices_only_object_with_sap" "$@"
 run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
 run "ruff" .venv/bin/ruff check .
 run "ruff format" .venv/bin/ruff format --check .
