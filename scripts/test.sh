@@ -2,7 +2,7 @@
 # The test command: sets everything up, then runs
 #   1. the Blender-side suite (datagen + add-on) with bpy 4.5 LTS,
 #   2. the tests of that suite that drive Blender, with bpy 5.0 (API-change coverage),
-#   3. the torch-side suite (core),
+#   3. the torch-side suite (core), beside 1 and 2,
 #   4. ruff (lint, and the formatting `ruff format` gives).
 # Fails if any of them fails; pytest's "no tests collected" counts as a failure.
 set -uo pipefail
@@ -21,6 +21,13 @@ run() {  # run LABEL CMD...
   local rc=$?
   if [ $rc -ne 0 ]; then echo "=== FAILED ($rc): $*"; status=1; fi
 }
+# The torch side runs beside the Blender suites: those wait on Blender and core subprocesses
+# much of the time (the whole command used about one of the two cores on average when the suites
+# ran one after another), so together they finish in less wall time. Its output is printed after
+# theirs.
+torch_log="$(mktemp)"
+( .venv/bin/python -m pytest -q tests/core "$@" >"$torch_log" 2>&1; echo $? >"$torch_log.rc" ) &
+torch_pid=$!
 run "Blender side, bpy 4.5" .venv/bin/python -m pytest -q tests/datagen tests/addon "$@"
 # bpy 5.0 (API-change coverage) runs the tests whose subject is Blender's API: rendering and
 # cameras, the entry script, the extension's install, panel, importers, scene export, operators
@@ -48,7 +55,12 @@ NS_TORCH_PYTHON="$root/.venv/bin/python" \
   --deselect "$bg::test_reconstruct_from_the_selection" \
   --deselect "$bg::test_reconstruct_the_selection_with_the_shipped_convonet" \
   --deselect "$bg::test_surface_a_vertices_only_object_with_sap" "$@"
-run "torch side" .venv/bin/python -m pytest -q tests/core "$@"
+wait "$torch_pid"
+echo "=== torch side (ran beside the Blender suites)"
+cat "$torch_log"
+torch_rc="$(cat "$torch_log.rc" 2>/dev/null || echo 1)"
+if [ "$torch_rc" -ne 0 ]; then echo "=== FAILED ($torch_rc): pytest tests/core"; status=1; fi
+rm -f "$torch_log" "$torch_log.rc"
 run "ruff" .venv/bin/ruff check .
 run "ruff format" .venv/bin/ruff format --check .
 exit $status
