@@ -18,7 +18,6 @@ Tiny instances (32 px, 2 views, 4 spp, 2000 points), as tests/datagen/test_pipel
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import shutil
@@ -38,7 +37,9 @@ from datagen.dataset import read_json
 from datagen.planning import PlannedInstance
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import loopback_netns  # tests/loopback_netns.py
+from test_pipeline import instance_files, manifest_records, splits  # the same dataset comparison
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = [
@@ -97,34 +98,11 @@ def datagen(
     )
 
 
-def instance_files(root: Path) -> dict[str, str]:
-    out = {}
-    for cls in sorted(
-        p for p in root.iterdir() if p.is_dir() and p.name not in ("splits", "preview")
-    ):
-        for f in sorted(cls.rglob("*")):
-            if f.is_file():
-                out[f.relative_to(root).as_posix()] = hashlib.sha256(f.read_bytes()).hexdigest()
-    return out
-
-
-def records(root: Path) -> dict[str, tuple]:
-    doc = read_json(root / "manifest.json")
-    return {
-        k: (r["seed"], r["status"], r.get("views"), r.get("sha256"))
-        for k, r in doc["instances"].items()
-    }
-
-
-def splits(root: Path) -> dict[str, list[str]]:
-    return {s: (root / "splits" / f"{s}.lst").read_text().split() for s in ("train", "val", "test")}
-
-
 def assert_same_dataset(a: Path, b: Path) -> None:
     files = instance_files(a)
     assert len(files) > 4 * 5
     assert instance_files(b) == files
-    assert records(b) == records(a)
+    assert manifest_records(b) == manifest_records(a)
     assert splits(b) == splits(a)
     assert not [p for p in b.rglob(".tmp-*")]
 
