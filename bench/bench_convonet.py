@@ -9,8 +9,12 @@ Two tables, printed as markdown:
    of the paper and of the demo), one batch of real items from the dataset, the step the shared
    trainer takes (forward, loss, backward, Adam step), best of --repeats after a warm-up; the
    ratio column is against the demo's ONet measured in this run.
+3. With ``--rooms DATASET``: sliding-window reconstruction of whole rooms by the room model
+   (``--room-model``, default the shipped ``convonet-rooms``), seconds by stage and per square
+   metre of floor (``params.json`` ``room.size_x * size_y``), and the windows each took.
 
     .venv/bin/python bench/bench_convonet.py [DATASET] [--checkpoint NAME=PATH ...] [--batch-size 16]
+        [--rooms out/train-rooms [--room-split test] [--room-model convonet-rooms]] [--max-rooms N] [--only-rooms]
 
 DATASET defaults to out/demo/dataset (the README demo's). Pin threads as the demo does
 (``OMP_NUM_THREADS=2``) for figures comparable to docs/BENCHMARKS.md.
@@ -66,6 +70,37 @@ def inference_table(checkpoints: dict[str, Path], dataset: Dataset, split: str) 
             + " | ".join(f"{np.mean(v):.3f}" for v in stages.values())
             + f" | {total:.3f} ({total / base:.2f}x) | {np.mean(evaluated):,.0f} |"
         )
+    return rows
+
+
+def room_table(
+    dataset: Dataset, split: str, checkpoint: Path, max_rooms: int | None = None
+) -> list[str]:
+    """Sliding-window reconstruction time per room and per square metre of its floor."""
+    trained = load_trained(checkpoint, "cpu")
+    rows = ["| room | floor m^2 | windows | encode s | MISE eval s | marching cubes s | total s | s / m^2 |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    per_m2, totals = [], []
+    for iid in dataset.split(split)[:max_rooms]:
+        inst = dataset.instance(iid)
+        room = inst.params()["room"]
+        area = float(room["size_x"]) * float(room["size_y"])
+        rec = trained.spec.reconstruct(
+            trained.model, inst, trained.config, OccupancyOptions(), trained.device
+        )
+        st = rec.extras["seconds_by_stage"]
+        total = rec.extras["seconds"]
+        per_m2.append(total / area)
+        totals.append(total)
+        rows.append(
+            f"| {iid} | {area:.1f} | {rec.extras['windows']} | {st['encode']:.2f} | "
+            f"{st['evaluate']:.2f} | {st['marching_cubes']:.2f} | {total:.2f} | "
+            f"{total / area:.3f} |"
+        )
+    rows.append(
+        f"| **mean** ({len(totals)} rooms) | | | | | | {np.mean(totals):.2f} | "
+        f"{np.mean(per_m2):.3f} |"
+    )
     return rows
 
 
@@ -132,7 +167,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--skip", action="append", default=[], help="skip training variants containing this"
     )
+    p.add_argument("--rooms", default=None, help="a dataset of rooms to time sliding windows on")
+    p.add_argument("--room-split", default="test")
+    p.add_argument("--room-model", default="convonet-rooms", help="shipped name or checkpoint")
+    p.add_argument("--max-rooms", type=int, default=None, help="time the first N rooms")
+    p.add_argument("--only-rooms", action="store_true", help="only the rooms table")
     args = p.parse_args(argv)
+    if args.rooms:
+        ckpt = Path(args.room_model)
+        if not ckpt.exists():
+            ckpt = model_path(args.room_model)
+        print(f"## Rooms by sliding windows ({args.rooms}, {args.room_split} split, {ckpt})\n")
+        print(
+            "\n".join(room_table(Dataset(args.rooms), args.room_split, ckpt, args.max_rooms)) + "\n"
+        )
+        if args.only_rooms:
+            return 0
     dataset = Dataset(args.dataset)
     checkpoints = dict(kv.split("=", 1) for kv in args.checkpoint)
     if not checkpoints:

@@ -6,13 +6,18 @@ model_best.pt, as `core eval` scores a run); at every mark of ``--iterations`` t
 far reconstructs the test split (MISE) and is scored: IoU, Chamfer-L1, normal consistency,
 F-score@1% (canonical frame, as in the ONet/ConvONet evaluation). The "same CPU time" table takes,
 for each budget of ``--seconds``, each method's last mark whose training time fits in it.
+A method stops before a mark its training time so far projects past ``--max-seconds``, so a slow
+variant costs no more than a fast one.
 
-    .venv/bin/python bench/bench_fidelity.py DATASET --iterations 200 600 1200 \\
-        [--methods onet plane64 triplane64 grid32] [--seconds 600 1800] [--png out/fidelity.png]
+    .venv/bin/python -u bench/bench_fidelity.py DATASET --iterations 25 100 200 400 \\
+        [--methods onet plane64 triplane64 grid32] [--seconds 300 600 1200] \\
+        [--max-seconds 1200] [--per-class 3] [--threads 1] [--png out/fidelity.png]
 
-Method names: ``onet`` (the demo's CPU-sized ONet: c_dim and hidden 128, lr 1e-3) and the
-ConvONet variants of ``core.methods.convonet.VARIANTS``. Every method gets the same batch
-(``--batch-size``, default 16), lr (``--lr``, default 5e-4 for ConvONet) and data.
+Method names: ``onet`` (the demo's CPU-sized ONet: c_dim and hidden 128, lr 1e-3), the ConvONet
+variants of ``core.methods.convonet.VARIANTS``, and ``scene`` (``convonet-scene``, the room model:
+a local 32^3 grid U-Net on crops of a 5 cm lattice, sliding windows over the whole room). Every
+method gets the same batch (``--batch-size``, default 16), lr (``--lr``, default 5e-4 for
+ConvONet) and data.
 """
 
 from __future__ import annotations
@@ -33,8 +38,10 @@ sys.path.insert(0, str(ROOT))
 from core.checkpoint import BEST  # noqa: E402
 from core.evaluate import mesh_scores  # noqa: E402
 from core.methods.convonet import VARIANTS, ConvONetConfig, ConvONetModelConfig  # noqa: E402
+from core.methods.convonet_scene_spec import ConvONetSceneConfig  # noqa: E402
 from core.methods.occupancy_spec import OccupancyOptions  # noqa: E402
 from core.methods.onet import ONetConfig, ONetModelConfig  # noqa: E402
+from core.model_zoo import model_path  # noqa: E402
 from core.registry import get_method  # noqa: E402
 from core.trainer import TrainConfig, Trainer, load_trained  # noqa: E402
 from datagen.dataset import Dataset  # noqa: E402
@@ -43,19 +50,31 @@ from datagen.provenance import versions  # noqa: E402
 KEYS = ("iou", "chamfer_l1", "normal_consistency", "fscore@0.01")
 
 
-def method_setup(name: str, lr: float | None) -> tuple[str, object, float]:
-    """(registered method, config, lr) of a bench method name."""
+def method_setup(
+    name: str, lr: float | None, n_inputs: int | None = None
+) -> tuple[str, object, float]:
+    """(registered method, config, lr) of a bench method name; ``n_inputs`` noisy input points
+    per shape when given (rooms: 10,000 as published), else each method's default."""
     if name == "onet":
         cpu = ONetModelConfig(c_dim=128, encoder_hidden=128, decoder_hidden=128)
-        return "onet", ONetConfig(model=cpu), lr or 1e-3
-    if name not in VARIANTS:
-        raise SystemExit(f"unknown method {name!r}: onet or one of {sorted(VARIANTS)}")
-    model = ConvONetModelConfig(**VARIANTS[name])  # type: ignore[arg-type]
-    return "convonet", ConvONetConfig(model=model), lr or 5e-4
+        method, config, default_lr = "onet", ONetConfig(model=cpu), 1e-3
+    elif name == "scene":
+        method, config, default_lr = "convonet-scene", ConvONetSceneConfig(), 5e-4
+    elif name in VARIANTS:
+        model = ConvONetModelConfig(**VARIANTS[name])  # type: ignore[arg-type]
+        method, config, default_lr = "convonet", ConvONetConfig(model=model), 5e-4
+    else:
+        raise SystemExit(f"unknown method {name!r}: onet, scene or one of {sorted(VARIANTS)}")
+    if n_inputs is not None:
+        config = dataclasses.replace(
+            config, data=dataclasses.replace(config.data, n_inputs=n_inputs)
+        )
+    return method, config, lr or default_lr
 
 
-def score(out: Path, instances: list, n_samples: int) -> dict[str, float]:
-    trained = load_trained(out / BEST, "cpu")
+def score(best: Path, instances: list, n_samples: int) -> dict[str, float]:
+    """Mean metrics of the checkpoint ``best`` on ``instances`` (over the non-empty meshes)."""
+    trained = load_trained(best, "cpu")
     spec = get_method(trained.spec.name)
     rows, empty = [], 0
     for inst in instances:
@@ -81,16 +100,42 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--max-instances", type=int, default=None)
+    p.add_argument(
+        "--per-class", type=int, default=None, help="score the first N test instances per class"
+    )
+    p.add_argument("--max-seconds", type=float, default=None, help="training time per method")
+    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.add_argument("--n-inputs", type=int, default=None, help="noisy input points per shape")
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="also score a model trained elsewhere (a shipped model's name or a checkpoint), at "
+        "the iteration and training time its checkpoint records",
+    )
     p.add_argument("--n-samples", type=int, default=100_000)
     p.add_argument("--png", default=None, help="write the curves here")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     dataset = Dataset(args.dataset)
-    instances = dataset.instances("test")[: args.max_instances]
+    instances = dataset.instances("test")
+    if args.per_class:
+        seen: dict[str, int] = {}
+        keep = []
+        for inst in instances:
+            cls = inst.id.split("/")[0]
+            if seen.get(cls, 0) < args.per_class:
+                keep.append(inst)
+                seen[cls] = seen.get(cls, 0) + 1
+        instances = keep
+    instances = instances[: args.max_instances]
     marks = sorted(args.iterations)
     results: dict[str, list[dict]] = {}
     for name in args.methods:
-        method, config, lr = method_setup(name, args.lr)
+        method, config, lr = method_setup(name, args.lr, args.n_inputs)
         with tempfile.TemporaryDirectory(prefix=f"bench-fid-{name}-") as out:
             train = TrainConfig(
                 iterations=marks[0], out=out, seed=args.seed, device="cpu",
@@ -100,17 +145,34 @@ def main(argv: list[str] | None = None) -> int:
             trainer = Trainer(method, dataset, train, config)
             rows = []
             for mark in marks:
+                if rows and args.max_seconds is not None:
+                    projected = rows[-1]["seconds"] * mark / rows[-1]["iterations"]
+                    if projected > args.max_seconds:
+                        print(f"{name}: stops at {rows[-1]['iterations']} iterations ({mark} "
+                              f"would take ~{projected:.0f} s)", file=sys.stderr, flush=True)  # fmt: skip
+                        break
                 trainer.train_config = dataclasses.replace(trainer.train_config, iterations=mark)
                 trainer.fit()
                 t0 = time.perf_counter()
                 rows.append(
                     {"iterations": mark, "seconds": trainer.elapsed,
-                     **score(Path(out), instances, args.n_samples),
+                     **score(Path(out) / BEST, instances, args.n_samples),
                      "eval_seconds": time.perf_counter() - t0}
                 )  # fmt: skip
                 print(f"{name} @ {mark}: {rows[-1]}", file=sys.stderr, flush=True)
             results[name] = rows
+    for spec in args.checkpoint:
+        name, _, where = spec.partition("=")
+        path = Path(where) if Path(where).exists() else model_path(where)
+        doc = torch.load(path, weights_only=True, map_location="cpu")
+        t0 = time.perf_counter()
+        row = {"iterations": int(doc["iteration"]), "seconds": float(doc["elapsed"]),
+               **score(path, instances, args.n_samples), "eval_seconds": 0.0}  # fmt: skip
+        row["eval_seconds"] = time.perf_counter() - t0
+        print(f"{name} ({path}) @ {row['iterations']}: {row}", file=sys.stderr, flush=True)
+        results[name] = [row]
     print(f"## Fidelity on `{args.dataset}` ({len(instances)} test instances)\n")
+    print("command: " + " ".join([Path(sys.executable).name, *sys.argv]) + "\n")
     print(
         f"batch {args.batch_size}, torch threads {torch.get_num_threads()}; versions {versions()}\n"
     )

@@ -55,6 +55,15 @@ TRAIN_OBJECTS_RENDER = [
     "--seed", "1", "--near-surface", "0.5", "--workers", "2", "--no-progress",
 ]  # fmt: skip
 
+#: The room model's training data: 60 seed-1 rooms (floor, 2-3 walls, 3-8 furniture objects; 42
+#: train / 6 val / 12 test), one 32 px view each (training reads points.npz, half of it near the
+#: surface, and pointcloud.npz).
+TRAIN_ROOMS_RENDER = [
+    "-m", "datagen", "render", "out/train-rooms", "--instances", "0", "--rooms", "60",
+    "--views", "1", "--resolution", "32", "--samples", "4", "--seed", "1",
+    "--near-surface", "0.5", "--workers", "2", "--no-progress",
+]  # fmt: skip
+
 MODELS: dict[str, dict[str, Any]] = {
     "convonet-objects": {
         "summary": "3-plane 64^2 ConvONet for chairs, tables, mugs and lamps from 3,000 noisy points",
@@ -98,16 +107,43 @@ MODELS: dict[str, dict[str, Any]] = {
         "run's. Retrain with the same command and a larger --iterations (on a GPU) for a useful "
         "model.",
     },
+    "convonet-rooms": {
+        "summary": "ConvONet for whole rooms: a local 32^3 grid U-Net trained on crops of a 5 cm "
+        "lattice (1.6 m), applied by sliding windows over the room, from 10,000 noisy points",
+        "data": "out/train-rooms",
+        "run": "out/models/convonet-rooms",
+        "render": TRAIN_ROOMS_RENDER,
+        # CPU-sized: batch 8 (published 32), one thread so that a second job can share the two
+        # cores; the crop model's defaults otherwise (convonet_scene_spec).
+        "train": [
+            "-m", "core", "train", "convonet-scene", "--dataset", "out/train-rooms",
+            "--out", "out/models/convonet-rooms", "--iterations", "250",
+            "--validate-every", "50", "--checkpoint-every", "25", "--threads", "1",
+            "--batch-size", "8", "--lr", "5e-4", "--val-points", "20000", "--seed", "0",
+            "--no-progress-bar",
+        ],
+        "threads": 1,
+        # Objects are not rooms: the demo's object split is no evaluation set for this model.
+        "eval_sets": ("heldout",),
+    },
 }  # fmt: skip
 
 
-def _run(argv: list[str], extra_env: dict[str, str] | None = None) -> None:
+def _pins(name: str | None) -> dict[str, str]:
+    """The environment pins of model ``name``'s commands (its thread count if it sets one)."""
+    threads = MODELS.get(name or "", {}).get("threads")
+    if threads is None:
+        return dict(PINS)
+    return {**PINS, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+
+
+def _run(argv: list[str], extra_env: dict[str, str] | None = None, name: str | None = None) -> None:
     print("+", PY, " ".join(argv), flush=True)
-    env = {**os.environ, **PINS, **(extra_env or {})}
+    env = {**os.environ, **_pins(name), **(extra_env or {})}
     subprocess.run([PY, *argv], cwd=ROOT, env=env, check=True)
 
 
-def machine() -> dict[str, Any]:
+def machine(name: str | None = None) -> dict[str, Any]:
     """What the card says about where training ran."""
     cpu = platform.processor() or "unknown"
     try:
@@ -121,7 +157,7 @@ def machine() -> dict[str, Any]:
         "cpu": cpu,
         "cores": os.cpu_count(),
         "gpu": None,
-        "threads": int(PINS["OMP_NUM_THREADS"]),
+        "threads": int(_pins(name)["OMP_NUM_THREADS"]),
         "platform": platform.platform(),
     }
 
@@ -129,8 +165,9 @@ def machine() -> dict[str, Any]:
 def _evaluate(name: str, checkpoint: Path, dataset: str, out: Path, env=None) -> dict[str, Any]:
     if out.exists():
         shutil.rmtree(out)  # our own evaluation folder under the run (core eval refuses others)
+    threads = _pins(name)["OMP_NUM_THREADS"]
     _run(["-m", "core", "eval", "--checkpoint", str(checkpoint), "--dataset", dataset,
-          "--split", "test", "--out", str(out), "--threads", "2"], env)  # fmt: skip
+          "--split", "test", "--out", str(out), "--threads", threads], env, name)  # fmt: skip
     metrics = json.loads((out / "metrics.json").read_text())
     return {
         "dataset": dataset,
@@ -156,14 +193,16 @@ def card(name: str) -> dict[str, Any]:
     run = ROOT / m["run"]
     best = run / "model_best.pt"
     doc = torch.load(best, weights_only=True, map_location="cpu")
-    if not (ROOT / "out/demo/dataset/manifest.json").exists():
+    sets = m.get("eval_sets", ("heldout", "demo"))
+    if "demo" in sets and not (ROOT / "out/demo/dataset/manifest.json").exists():
         _run(DEMO_RENDER)
     dataset = Dataset(ROOT / m["data"])
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     val = [(r["iteration"], r["val_iou"]) for r in log if "val_iou" in r]
     evaluation = {
-        "heldout": _evaluate(name, best, m["data"], run / "eval-heldout", m.get("environment")),
-        "demo": _evaluate(name, best, "out/demo/dataset", run / "eval-demo", m.get("environment")),
+        key: _evaluate(name, best, data, run / f"eval-{key}", m.get("environment"))
+        for key, data in (("heldout", m["data"]), ("demo", "out/demo/dataset"))
+        if key in sets
     }
     last = torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")
     doc_card = {
@@ -176,7 +215,7 @@ def card(name: str) -> dict[str, Any]:
             "render": [PY, *m["render"]],
             "train": [PY, *m["train"]],
             "ship": [PY, "scripts/ship_model.py", "run", name],
-            "environment": {**PINS, **m.get("environment", {})},
+            "environment": {**_pins(name), **m.get("environment", {})},
         },
         "training_data": {
             "dataset": m["data"],
@@ -192,7 +231,7 @@ def card(name: str) -> dict[str, Any]:
         "best_val_iou": doc["best"]["value"],
         "val_curve": val,
         "wall_time_s": round(float(last["elapsed"]), 1),
-        "machine": machine(),
+        "machine": machine(name),
         "method_config": doc["method_config"],
         "train_config": doc["train_config"],
         "versions": doc["versions"],
@@ -236,6 +275,11 @@ def _extraction(c: dict[str, Any]) -> str:
     )
 
 
+def _inputs(c: dict[str, Any]) -> str:
+    """The number of input points the card's evaluation gave the model, as text."""
+    return f"{c['method_config'].get('data', {}).get('n_inputs', 3000):,}"
+
+
 def card_markdown(c: dict[str, Any]) -> str:
     d = c["training_data"]
     mc = c["machine"]
@@ -273,17 +317,23 @@ def card_markdown(c: dict[str, Any]) -> str:
         *([f"**Note.** {c['note']}", ""] if c.get("note") else []),
         "## Evaluation on held-out instances",
         "",
-        "Canonical object frame (longest side 1), " + _extraction(c) + ", 3,000 noisy input "
+        "Canonical frame (longest side 1), " + _extraction(c) + f", {_inputs(c)} noisy input "
         "points (sigma 0.005); Chamfer-L1 = (accuracy + completeness) / 2, not x10.",
         "",
         f"Training dataset's test split (seed {d['seed']}, instances training never saw):",
         "",
         *_table(c["evaluation"]["heldout"]),
         "",
-        "The README demo's test split (`out/demo/dataset`, seed 0):",
-        "",
-        *_table(c["evaluation"]["demo"]),
-        "",
+        *(
+            [
+                "The README demo's test split (`out/demo/dataset`, seed 0):",
+                "",
+                *_table(c["evaluation"]["demo"]),
+                "",
+            ]
+            if "demo" in c["evaluation"]
+            else []
+        ),
         f"Command: `{c['evaluation']['heldout']['command']}`.",
         "",
         "Validation IoU during training (iteration, IoU): "
@@ -301,9 +351,9 @@ def main() -> int:
     args = p.parse_args()
     m = MODELS[args.name]
     if args.action == "run":
-        _run(m["render"])
+        _run(m["render"], name=args.name)
         resume = ["--resume"] if (ROOT / m["run"] / "checkpoint.pt").exists() else []
-        _run([*m["train"], *resume], m.get("environment"))
+        _run([*m["train"], *resume], m.get("environment"), args.name)
     card(args.name)
     return 0
 
