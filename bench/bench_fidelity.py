@@ -72,15 +72,19 @@ def method_setup(
     return method, config, lr or default_lr
 
 
-def score(best: Path, instances: list, n_samples: int) -> dict[str, float]:
-    """Mean metrics of the checkpoint ``best`` on ``instances`` (over the non-empty meshes)."""
+def score(
+    best: Path, instances: list, n_samples: int, options: dict[str, str] | None = None
+) -> dict[str, float]:
+    """Mean metrics of the checkpoint ``best`` on ``instances`` (over the non-empty meshes);
+    ``options``: reconstruction options (``-o KEY=VALUE``) for the methods that have them."""
     trained = load_trained(best, "cpu")
     spec = get_method(trained.spec.name)
+    known = {f.name: f for f in dataclasses.fields(spec.options_cls)}
+    chosen = {k: int(v) if v.isdigit() else v for k, v in (options or {}).items() if k in known}
+    opts = spec.options_cls(**chosen) if chosen else OccupancyOptions()
     rows, empty = [], 0
     for inst in instances:
-        rec = spec.reconstruct(
-            trained.model, inst, trained.config, OccupancyOptions(), trained.device
-        )
+        rec = spec.reconstruct(trained.model, inst, trained.config, opts, trained.device)
         if len(rec.mesh.faces) == 0:
             empty += 1
             continue
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("dataset")
-    p.add_argument("--methods", nargs="+", default=["onet", "plane64", "triplane64", "grid32"])
+    p.add_argument("--methods", nargs="*", default=["onet", "plane64", "triplane64", "grid32"])
     p.add_argument("--iterations", type=int, nargs="+", default=[200, 600])
     p.add_argument("--seconds", type=float, nargs="*", default=[])
     p.add_argument("--batch-size", type=int, default=16)
@@ -106,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-seconds", type=float, default=None, help="training time per method")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
     p.add_argument("--n-inputs", type=int, default=None, help="noisy input points per shape")
+    p.add_argument(
+        "-o", "--option", action="append", default=[], metavar="KEY=VALUE",
+        help="a reconstruction option for the methods that have it (e.g. window_keep=64)",
+    )  # fmt: skip
     p.add_argument(
         "--checkpoint",
         action="append",
@@ -133,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         instances = keep
     instances = instances[: args.max_instances]
     marks = sorted(args.iterations)
+    options = dict(kv.split("=", 1) for kv in args.option)
     results: dict[str, list[dict]] = {}
     for name in args.methods:
         method, config, lr = method_setup(name, args.lr, args.n_inputs)
@@ -156,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 rows.append(
                     {"iterations": mark, "seconds": trainer.elapsed,
-                     **score(Path(out) / BEST, instances, args.n_samples),
+                     **score(Path(out) / BEST, instances, args.n_samples, options),
                      "eval_seconds": time.perf_counter() - t0}
                 )  # fmt: skip
                 print(f"{name} @ {mark}: {rows[-1]}", file=sys.stderr, flush=True)
@@ -167,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         doc = torch.load(path, weights_only=True, map_location="cpu")
         t0 = time.perf_counter()
         row = {"iterations": int(doc["iteration"]), "seconds": float(doc["elapsed"]),
-               **score(path, instances, args.n_samples), "eval_seconds": 0.0}  # fmt: skip
+               **score(path, instances, args.n_samples, options), "eval_seconds": 0.0}  # fmt: skip
         row["eval_seconds"] = time.perf_counter() - t0
         print(f"{name} ({path}) @ {row['iterations']}: {row}", file=sys.stderr, flush=True)
         results[name] = [row]

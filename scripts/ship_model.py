@@ -125,6 +125,9 @@ MODELS: dict[str, dict[str, Any]] = {
         "threads": 1,
         # Objects are not rooms: the demo's object split is no evaluation set for this model.
         "eval_sets": ("heldout",),
+        # Windows contributing 64 cells per axis (128^3 with the U-Net's reach): the same field as
+        # the default 32, 3.5x faster (convonet_scene_spec.SceneOptions).
+        "eval_options": ["-o", "window_keep=64"],
     },
 }  # fmt: skip
 
@@ -166,13 +169,16 @@ def _evaluate(name: str, checkpoint: Path, dataset: str, out: Path, env=None) ->
     if out.exists():
         shutil.rmtree(out)  # our own evaluation folder under the run (core eval refuses others)
     threads = _pins(name)["OMP_NUM_THREADS"]
+    options = MODELS[name].get("eval_options", [])
     _run(["-m", "core", "eval", "--checkpoint", str(checkpoint), "--dataset", dataset,
-          "--split", "test", "--out", str(out), "--threads", threads], env, name)  # fmt: skip
+          "--split", "test", "--out", str(out), "--threads", threads, *options],
+         env, name)  # fmt: skip
     metrics = json.loads((out / "metrics.json").read_text())
     return {
         "dataset": dataset,
         "split": "test",
-        "command": f"{PY} -m core eval --model {name} --dataset {dataset} --split test --out OUT",
+        "command": f"{PY} -m core eval --model {name} --dataset {dataset} --split test --out OUT"
+        + "".join(f" {o}" for o in options),
         "n_instances": len(metrics["instances"]),
         "n_empty": metrics["n_empty"],
         "mean": metrics["mean"],

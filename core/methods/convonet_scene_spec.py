@@ -81,6 +81,11 @@ class ConvONetSceneConfig:
             )
 
 
+#: Metres of empty space kept around a room's input points when reconstructing (4 cells at the
+#: default 5 cm): enough for the surface at the outermost points to come from the model.
+LATTICE_MARGIN = 0.2
+
+
 class ConvONetScene(ConvONet):
     """A ConvONet whose grid is a crop of the scene lattice: items carry their crop's first
     cell, positions enter the networks as offsets inside their voxel."""
@@ -126,30 +131,45 @@ class ConvONetScene(ConvONet):
             stats["empty_crops"] = float(batch["empty"].sum())
         return loss, stats
 
-    def predict_scene_fn(self, inputs: np.ndarray, scale: float):
+    def predict_scene_fn(self, inputs: np.ndarray, scale: float, window_keep: int | None = None):
         """Encode a whole room's inputs (T, 3) in its canonical frame by sliding windows; return
-        canonical points (M, 3) numpy -> probabilities (M,) numpy, and the number of windows."""
+        canonical points (M, 3) numpy -> probabilities (M,) numpy, and the number of windows.
+
+        The lattice covers the inputs' bounding box grown by :data:`LATTICE_MARGIN` metres (in
+        the padded canonical cube): space farther than that from every input point is empty
+        (probability 0) without being encoded. Each window contributes ``window_keep`` cells
+        per axis (None: the model's ``data.window_keep``); the stitched volume does not depend on
+        it, only time and memory do."""
         cfg = self.config
         device = next(self.parameters()).device
         metric = torch.as_tensor(np.asarray(inputs, np.float32) * scale, device=device)
         f = 2 ** (cfg.model.unet3d_levels - 1)
         box = cfg.extraction.box_size / 2 * scale
-        frame = VolumeFrame.covering(np.full(3, -box), np.full(3, box), cfg.data.voxel, f)
-        keep = max(f, cfg.data.window_keep // f * f)
+        lo = np.maximum(metric.min(0).values.cpu().numpy() - LATTICE_MARGIN, -box)
+        hi = np.minimum(metric.max(0).values.cpu().numpy() + LATTICE_MARGIN, box)
+        frame = VolumeFrame.covering(lo, hi, cfg.data.voxel, f)
+        keep = window_keep or cfg.data.window_keep
+        keep = max(f, keep // f * f)
         was = self.training
         self.eval()
         with torch.no_grad():
             features, n_windows = sliding_window_features(self, metric, frame, keep)
         self.train(was)
         chunk = cfg.extraction.eval_batch
+        lattice_lo = torch.as_tensor(np.asarray(frame.start) * cfg.data.voxel, device=device)
+        lattice_hi = lattice_lo + torch.as_tensor(np.asarray(frame.shape) * cfg.data.voxel,
+                                                  device=device)  # fmt: skip
 
         def occupancy(points: np.ndarray) -> np.ndarray:
             q = torch.as_tensor(np.asarray(points, np.float32) * scale, device=device)
-            out = np.empty(len(q), np.float32)
+            out = np.zeros(len(q), np.float32)
+            inside = ((q >= lattice_lo) & (q < lattice_hi)).all(-1)
+            where = torch.nonzero(inside)[:, 0]
             with torch.no_grad():
-                for s in range(0, len(q), chunk):
-                    logits = decode_volume(self, features, frame, q[s : s + chunk])
-                    out[s : s + chunk] = torch.sigmoid(logits).cpu().numpy()
+                for s in range(0, len(where), chunk):
+                    rows = where[s : s + chunk]
+                    logits = decode_volume(self, features, frame, q[rows])
+                    out[rows.cpu().numpy()] = torch.sigmoid(logits).cpu().numpy()
             return out
 
         return occupancy, n_windows
@@ -235,7 +255,12 @@ class RoomCropDataset(TorchDataset):
 
 @dataclass
 class SceneOptions(OccupancyOptions):
-    """As for objects (extraction, resolution, input_seed)."""
+    """As for objects (extraction, resolution, input_seed), and ``window_keep``: cells per axis
+    each sliding window contributes (None: the model's ``data.window_keep``; the result is the
+    same, only time and memory change: a window holds ``window_keep`` + 2 x the U-Net's reach
+    cells per axis, 32 for the default model)."""
+
+    window_keep: int | None = bounded(None, ge=1)
 
 
 @register_method("convonet-scene")
@@ -298,7 +323,9 @@ class ConvONetSceneSpec(OccupancySpec):
         )
         ex = config.extraction
         t0 = time.perf_counter()
-        fn, n_windows = model.predict_scene_fn(inputs, float(cloud.scale))
+        fn, n_windows = model.predict_scene_fn(
+            inputs, float(cloud.scale), getattr(options, "window_keep", None)
+        )
         t_encode = time.perf_counter() - t0
         mesh = extract_mesh(
             fn,

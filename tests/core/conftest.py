@@ -46,18 +46,29 @@ def colour_field(p: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Shape:
-    """An analytic shape in the canonical frame: "sphere" (radius 0.5) or "box" (extents, max 1)."""
+    """An analytic shape in the canonical frame: "sphere" (radius 0.5) or "box" (extents, max 1);
+    or "mesh": a watertight canonical-frame ``solid`` (e.g. a datagen room), labelled and sampled
+    by datagen's own supervision functions."""
 
     kind: str
     extents: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    solid: trimesh.Trimesh | None = None
 
     def inside(self, p: np.ndarray) -> np.ndarray:
+        if self.kind == "mesh":
+            from datagen.supervision import occupancy
+
+            return occupancy(self.solid, p)
         if self.kind == "sphere":
             return np.linalg.norm(p, axis=1) < 0.5
         return np.all(np.abs(p) < np.asarray(self.extents) / 2, axis=1)
 
     def surface(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """n points on the surface with outward unit normals."""
+        if self.kind == "mesh":
+            from datagen.supervision import sample_surface
+
+            return sample_surface(self.solid, n, rng)
         if self.kind == "sphere":
             nrm = rng.normal(size=(n, 3))
             nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
@@ -73,6 +84,8 @@ class Shape:
         return pts, nrm
 
     def mesh(self) -> trimesh.Trimesh:
+        if self.kind == "mesh":
+            return self.solid
         if self.kind == "sphere":
             return trimesh.creation.icosphere(subdivisions=3, radius=0.5)
         # Subdivided so that the box has enough vertices for decimation/texturing tests.
