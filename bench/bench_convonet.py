@@ -14,7 +14,7 @@ Two tables, printed as markdown:
    metre of floor (``params.json`` ``room.size_x * size_y``), and the windows each took.
 
     .venv/bin/python bench/bench_convonet.py [DATASET] [--checkpoint NAME=PATH ...] [--batch-size 16]
-        [--rooms out/train-rooms [--room-split test] [--room-model convonet-rooms]] [--max-rooms N] [--only-rooms]
+        [--rooms out/train-rooms [--room-split test] [--room-model convonet-rooms]] [--max-rooms N] [--window-keep 64] [--only-rooms]
 
 DATASET defaults to out/demo/dataset (the README demo's). Pin threads as the demo does
 (``OMP_NUM_THREADS=2``) for figures comparable to docs/BENCHMARKS.md.
@@ -74,9 +74,15 @@ def inference_table(checkpoints: dict[str, Path], dataset: Dataset, split: str) 
 
 
 def room_table(
-    dataset: Dataset, split: str, checkpoint: Path, max_rooms: int | None = None
+    dataset: Dataset,
+    split: str,
+    checkpoint: Path,
+    max_rooms: int | None = None,
+    window_keep: int | None = None,
 ) -> list[str]:
     """Sliding-window reconstruction time per room and per square metre of its floor."""
+    from core.methods.convonet_scene_spec import SceneOptions
+
     trained = load_trained(checkpoint, "cpu")
     rows = ["| room | floor m^2 | windows | encode s | MISE eval s | marching cubes s | total s | s / m^2 |",
             "|---|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
@@ -86,8 +92,9 @@ def room_table(
         room = inst.params()["room"]
         area = float(room["size_x"]) * float(room["size_y"])
         rec = trained.spec.reconstruct(
-            trained.model, inst, trained.config, OccupancyOptions(), trained.device
-        )
+            trained.model, inst, trained.config, SceneOptions(window_keep=window_keep),
+            trained.device,
+        )  # fmt: skip
         st = rec.extras["seconds_by_stage"]
         total = rec.extras["seconds"]
         per_m2.append(total / area)
@@ -171,15 +178,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--room-split", default="test")
     p.add_argument("--room-model", default="convonet-rooms", help="shipped name or checkpoint")
     p.add_argument("--max-rooms", type=int, default=None, help="time the first N rooms")
+    p.add_argument("--window-keep", type=int, default=None, help="cells per window and axis")
     p.add_argument("--only-rooms", action="store_true", help="only the rooms table")
     args = p.parse_args(argv)
     if args.rooms:
         ckpt = Path(args.room_model)
         if not ckpt.exists():
             ckpt = model_path(args.room_model)
-        print(f"## Rooms by sliding windows ({args.rooms}, {args.room_split} split, {ckpt})\n")
+        print(f"## Rooms by sliding windows ({args.rooms}, {args.room_split} split, {ckpt}, "
+              f"window_keep {args.window_keep or 'of the model'})\n")  # fmt: skip
         print(
-            "\n".join(room_table(Dataset(args.rooms), args.room_split, ckpt, args.max_rooms)) + "\n"
+            "\n".join(
+                room_table(
+                    Dataset(args.rooms), args.room_split, ckpt, args.max_rooms, args.window_keep
+                )
+            )
+            + "\n"
         )
         if args.only_rooms:
             return 0

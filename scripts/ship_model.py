@@ -128,6 +128,11 @@ MODELS: dict[str, dict[str, Any]] = {
         # Windows contributing 64 cells per axis (128^3 with the U-Net's reach): the same field as
         # the default 32, 3.5x faster (convonet_scene_spec.SceneOptions).
         "eval_options": ["-o", "window_keep=64"],
+        "note": "Not converged: 250 CPU iterations, validation IoU still rising (0.473, 0.552, "
+        "0.586, 0.591, 0.621 at 50 to 250; crop IoU, the volumetric IoU of one fixed crop per "
+        "validation room). Trained on one thread while another job used the other core, about "
+        "19 s per iteration. Retrain with the same command and a larger --iterations (or batch "
+        "32 as published, on a GPU) for a better model.",
     },
 }  # fmt: skip
 
@@ -316,7 +321,8 @@ def card_markdown(c: dict[str, Any]) -> str:
         f"are iteration {c['best_iteration']}'s, the best validation IoU "
         f"({c['best_val_iou']:.4f}).",
         f"- Training wall time {c['wall_time_s'] / 60:.1f} min on {mc['cpu']} "
-        f"({mc['threads']} threads of {mc['cores']} cores, no GPU), {mc['platform']}.",
+        f"({mc['threads']} thread{'s' if mc['threads'] != 1 else ''} of {mc['cores']} cores, no GPU), "
+        f"{mc['platform']}.",
         f"- Versions: {', '.join(f'{k} {v}' for k, v in sorted(c['versions'].items()))}.",
         f"- File: `{MODEL_FILE}`, {c['size_bytes'] / 1e6:.1f} MB (weights only).",
         "",

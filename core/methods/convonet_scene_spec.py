@@ -257,8 +257,8 @@ class RoomCropDataset(TorchDataset):
 class SceneOptions(OccupancyOptions):
     """As for objects (extraction, resolution, input_seed), and ``window_keep``: cells per axis
     each sliding window contributes (None: the model's ``data.window_keep``; the result is the
-    same, only time and memory change: a window holds ``window_keep`` + 2 x the U-Net's reach
-    cells per axis, 32 for the default model)."""
+    same, only time and memory change: a window holds ``window_keep`` plus twice the U-Net's
+    reach cells per axis, the reach being 32 cells for the default 3-level model)."""
 
     window_keep: int | None = bounded(None, ge=1)
 

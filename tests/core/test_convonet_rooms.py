@@ -14,6 +14,7 @@ from core.cli import main
 from core.methods.convonet import ConvONetModelConfig
 from core.methods.convonet_scene import VolumeFrame, decode_volume, encode_volume
 from core.methods.convonet_scene_spec import (
+    LATTICE_MARGIN,
     ConvONetScene,
     ConvONetSceneConfig,
     RoomCropDataset,
@@ -128,3 +129,63 @@ def test_rooms_train_reconstruct_and_evaluate_through_the_cli(
     assert (
         main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(tmp_path / "ev")]) == 0
     )
+
+
+#: A room no training room is: seed 904 draws a 3.87 m x 4.88 m floor with two walls.
+HELD_OUT_ROOM = 904
+#: Floors for the shipped model on it (measured: IoU 0.744, Chamfer-L1 0.0052, session 6).
+ROOM_IOU_FLOOR = 0.65
+ROOM_CHAMFER_CEILING = 0.01
+
+
+def test_the_shipped_room_model_reconstructs_a_room_four_times_its_crop(
+    make_dataset, synth, tmp_path: Path
+) -> None:
+    """Issue 10: the shipped room model (trained on 1.6 m crops) reconstructs a held-out room of
+    more than four times a crop's footprint by sliding windows, through the real CLI; the mesh is
+    watertight, a volume, and close to the room."""
+    import trimesh
+
+    from core.model_zoo import read_card
+    from datagen.shapes import generate_room, to_canonical
+
+    params, world, _ = generate_room(HELD_OUT_ROOM)
+    card = read_card("convonet-rooms")
+    model, data = card["method_config"]["model"], card["method_config"]["data"]
+    crop = model["grid_resolution"] * data["voxel"]  # metres
+    room = params["room"]
+    assert room["size_x"] * room["size_y"] >= 4 * crop**2
+    assert min(room["size_x"], room["size_y"]) > 2 * crop  # at least two crops on each side
+    spec = synth.InstanceSpec(
+        "room/000000",
+        synth.Shape("mesh", solid=to_canonical(world, params["loc"], params["scale"])),
+        loc=tuple(params["loc"]),
+        scale=float(params["scale"]),
+        split="test",
+        seed=HELD_OUT_ROOM,
+    )
+    make_dataset(tmp_path / "rooms", [spec], n_points=50_000, n_surface=100_000, n_views=1,
+                 image_size=32)  # fmt: skip
+    out = tmp_path / "bundle"
+    argv = ["reconstruct", "--model", "convonet-rooms", "--dataset", str(tmp_path / "rooms")]
+    # Windows of 64 cells: 2 x 2 on the floor, each 3.2 m, so every seam crosses the room.
+    argv += ["--instance", "room/000000", "--out", str(out), "-o", "window_keep=64"]
+    assert main(argv) == 0
+    doc = json.loads((out / "bundle.json").read_text())
+    assert doc["method"] == "convonet-scene"
+    assert doc["reconstruction"]["windows"] >= 4
+    mesh = trimesh.load(out / "mesh.ply", process=True)
+    assert mesh.is_watertight and mesh.is_volume
+    # Nothing beyond the empty margin the lattice keeps around the input points, and little
+    # surface outside the room's box (the floor's open front edge runs on a little; world frame,
+    # metres). Measured: 1.2 % of the area more than 5 cm outside.
+    lo, hi = world.bounds
+    grow = LATTICE_MARGIN + 4 * data["voxel"]  # the lattice is a multiple of 4 cells
+    assert (mesh.bounds[0] > lo - grow).all() and (mesh.bounds[1] < hi + grow).all()
+    centres, areas = mesh.triangles_center, mesh.area_faces
+    outside = ((centres < lo - 0.05) | (centres > hi + 0.05)).any(axis=1)
+    assert areas[outside].sum() < 0.05 * areas.sum()
+    assert 0.8 < mesh.area / world.area < 1.2
+    metrics = doc["metrics"]
+    assert metrics["iou"] >= ROOM_IOU_FLOOR, metrics
+    assert metrics["chamfer_l1"] <= ROOM_CHAMFER_CEILING, metrics
