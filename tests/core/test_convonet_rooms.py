@@ -189,3 +189,26 @@ def test_the_shipped_room_model_reconstructs_a_room_four_times_its_crop(
     metrics = doc["metrics"]
     assert metrics["iou"] >= ROOM_IOU_FLOOR, metrics
     assert metrics["chamfer_l1"] <= ROOM_CHAMFER_CEILING, metrics
+
+
+def test_window_size_changes_time_not_the_field() -> None:
+    """`-o window_keep=N` only changes how the lattice is cut: the probabilities at every query
+    agree (to float32 rounding), and queries beyond the lattice's empty margin around the inputs are 0."""
+    torch.manual_seed(0)
+    cfg = _config()
+    model = ConvONetScene(cfg)
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    rng = np.random.default_rng(0)
+    inputs = rng.uniform(-0.3, 0.3, size=(3000, 3))  # canonical; scale 2 m: a 1.2 m cube of points
+    queries = rng.uniform(-0.55, 0.55, size=(4000, 3))
+    fields = []
+    for keep in (8, 16, 1000):
+        fn, n_windows = model.predict_scene_fn(inputs, 2.0, window_keep=keep)
+        fields.append((fn(queries), n_windows))
+    assert fields[0][1] > fields[1][1] > fields[2][1] == 1
+    for probs, _ in fields[1:]:
+        np.testing.assert_allclose(probs, fields[0][0], atol=1e-5)
+    far = (np.abs(queries * 2.0) > 0.6 + LATTICE_MARGIN + 4 * cfg.data.voxel).any(axis=1)
+    assert far.sum() > 100 and (fields[0][0][far] == 0).all()
+    assert fields[0][0][~far].max() > 0.01  # a field, not zeros, where the inputs are
