@@ -35,7 +35,6 @@ sys.path.insert(0, str(ROOT))
 
 from core.data import OccupancyDataset  # noqa: E402
 from core.methods.convonet import VARIANTS, ConvONet, ConvONetConfig, ConvONetModelConfig  # noqa: E402
-from core.methods.occupancy_spec import OccupancyOptions  # noqa: E402
 from core.methods.onet import ONet, ONetConfig, ONetModelConfig  # noqa: E402
 from core.model_zoo import model_path  # noqa: E402
 from core.trainer import load_trained  # noqa: E402
@@ -57,7 +56,7 @@ def inference_table(checkpoints: dict[str, Path], dataset: Dataset, split: str) 
         for iid in dataset.split(split):
             inst = dataset.instance(iid)
             rec = trained.spec.reconstruct(
-                trained.model, inst, trained.config, OccupancyOptions(), trained.device
+                trained.model, inst, trained.config, trained.spec.options_cls(), trained.device
             )
             for k in stages:
                 stages[k].append(rec.extras["seconds_by_stage"][k])

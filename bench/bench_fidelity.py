@@ -36,13 +36,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from core.checkpoint import BEST  # noqa: E402
+from core.cli import split_options  # noqa: E402
 from core.evaluate import mesh_scores  # noqa: E402
 from core.methods.convonet import VARIANTS, ConvONetConfig, ConvONetModelConfig  # noqa: E402
 from core.methods.convonet_scene_spec import ConvONetSceneConfig  # noqa: E402
-from core.methods.occupancy_spec import OccupancyOptions  # noqa: E402
 from core.methods.onet import ONetConfig, ONetModelConfig  # noqa: E402
 from core.model_zoo import model_path  # noqa: E402
-from core.registry import get_method  # noqa: E402
+from core.registry import config_fields, get_method, replace_paths  # noqa: E402
 from core.trainer import TrainConfig, Trainer, load_trained  # noqa: E402
 from datagen.dataset import Dataset  # noqa: E402
 from datagen.provenance import versions  # noqa: E402
@@ -73,15 +73,16 @@ def method_setup(
 
 
 def score(
-    best: Path, instances: list, n_samples: int, options: dict[str, str] | None = None
+    best: Path, instances: list, n_samples: int, options: list[str] | None = None
 ) -> dict[str, float]:
     """Mean metrics of the checkpoint ``best`` on ``instances`` (over the non-empty meshes);
-    ``options``: reconstruction options (``-o KEY=VALUE``) for the methods that have them."""
+    ``options``: reconstruction options (``KEY=VALUE``, as ``core -o``), each given to the
+    methods that have it."""
     trained = load_trained(best, "cpu")
     spec = get_method(trained.spec.name)
-    known = {f.name: f for f in dataclasses.fields(spec.options_cls)}
-    chosen = {k: int(v) if v.isdigit() else v for k, v in (options or {}).items() if k in known}
-    opts = spec.options_cls(**chosen) if chosen else OccupancyOptions()
+    known = config_fields(spec.options_cls)
+    mine = [kv for kv in options or [] if kv.partition("=")[0].replace("-", "_") in known]
+    opts = replace_paths(spec.options_cls(), split_options(mine, spec)[1])
     rows, empty = [], 0
     for inst in instances:
         rec = spec.reconstruct(trained.model, inst, trained.config, opts, trained.device)
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         instances = keep
     instances = instances[: args.max_instances]
     marks = sorted(args.iterations)
-    options = dict(kv.split("=", 1) for kv in args.option)
+    options = args.option
     results: dict[str, list[dict]] = {}
     for name in args.methods:
         method, config, lr = method_setup(name, args.lr, args.n_inputs)

@@ -156,15 +156,13 @@ class ConvONetScene(ConvONet):
             features, n_windows = sliding_window_features(self, metric, frame, keep)
         self.train(was)
         chunk = cfg.extraction.eval_batch
-        lattice_lo = torch.as_tensor(np.asarray(frame.start) * cfg.data.voxel, device=device)
-        lattice_hi = lattice_lo + torch.as_tensor(np.asarray(frame.shape) * cfg.data.voxel,
-                                                  device=device)  # fmt: skip
+        shape = torch.as_tensor(frame.shape, device=device)
 
         def occupancy(points: np.ndarray) -> np.ndarray:
             q = torch.as_tensor(np.asarray(points, np.float32) * scale, device=device)
             out = np.zeros(len(q), np.float32)
-            inside = ((q >= lattice_lo) & (q < lattice_hi)).all(-1)
-            where = torch.nonzero(inside)[:, 0]
+            u = frame.continuous(q)  # lattice coordinates: inside is [0, shape) on every axis
+            where = torch.nonzero(((u >= 0) & (u < shape)).all(-1))[:, 0]
             with torch.no_grad():
                 for s in range(0, len(where), chunk):
                     rows = where[s : s + chunk]
@@ -313,7 +311,7 @@ class ConvONetSceneSpec(OccupancySpec):
         model: ConvONetScene,
         instance: Instance,
         config: ConvONetSceneConfig,
-        options: OccupancyOptions,
+        options: SceneOptions,
         device: torch.device,
     ) -> Reconstruction:
         from core.extract import extract_mesh
@@ -323,9 +321,7 @@ class ConvONetSceneSpec(OccupancySpec):
         )
         ex = config.extraction
         t0 = time.perf_counter()
-        fn, n_windows = model.predict_scene_fn(
-            inputs, float(cloud.scale), getattr(options, "window_keep", None)
-        )
+        fn, n_windows = model.predict_scene_fn(inputs, float(cloud.scale), options.window_keep)
         t_encode = time.perf_counter() - t0
         mesh = extract_mesh(
             fn,
