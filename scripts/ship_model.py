@@ -126,7 +126,7 @@ MODELS: dict[str, dict[str, Any]] = {
         # Objects are not rooms: the demo's object split is no evaluation set for this model.
         "eval_sets": ("heldout",),
         # Windows contributing 64 cells per axis (128^3 with the U-Net's reach): the same field as
-        # the default 32, 3.5x faster (convonet_scene_spec.SceneOptions).
+        # the default 32, about 3.4x faster (convonet_scene_spec.SceneOptions).
         "eval_options": ["-o", "window_keep=64"],
         "note": "Not converged: 250 CPU iterations, validation IoU still rising (0.473, 0.552, "
         "0.586, 0.591, 0.621 at 50 to 250; crop IoU, the volumetric IoU of one fixed crop per "
