@@ -3,8 +3,9 @@
 Two tables, printed as markdown:
 
 1. Inference per object, split by stage (encode, MISE evaluation, marching cubes), for the
-   checkpoints given (default: the shipped ConvONet and, when it exists, the demo's ONet) on a
-   dataset's test split. The published figure is 327 ms per object for ConvONet on a GPU.
+   checkpoints given (default: the demo's ONet when it exists, the shipped ConvONet and the
+   shipped learned SAP) on a dataset's test split. Published on a GPU: 327 ms per object for
+   ConvONet, 0.06 s for learned SAP (whose "MISE eval" column is its DPSR solve at 128^3).
 2. Training iterations per second per variant (plane64, triplane64, grid32, grid64 and the ONet
    of the paper and of the demo), one batch of real items from the dataset, the step the shared
    trainer takes (forward, loss, backward, Adam step), best of --repeats after a warm-up; the
@@ -61,13 +62,15 @@ def inference_table(checkpoints: dict[str, Path], dataset: Dataset, split: str) 
             for k in stages:
                 stages[k].append(rec.extras["seconds_by_stage"][k])
             totals.append(rec.extras["seconds"])
-            evaluated.append(rec.extras["n_evaluated"])
+            # SAP-learned evaluates no query points: its "evaluate" stage is the DPSR solve.
+            evaluated.append(rec.extras.get("n_evaluated", float("nan")))
         total = float(np.mean(totals))
         base = base or total
         rows.append(
             f"| {name} | {len(totals)} | "
             + " | ".join(f"{np.mean(v):.3f}" for v in stages.values())
-            + f" | {total:.3f} ({total / base:.2f}x) | {np.mean(evaluated):,.0f} |"
+            + f" | {total:.3f} ({total / base:.2f}x) | "
+            + (f"{np.mean(evaluated):,.0f} |" if np.isfinite(evaluated).all() else "- (DPSR) |")
         )
     return rows
 
@@ -202,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         if DEMO_ONET.exists():
             checkpoints["onet (demo, 100 it)"] = str(DEMO_ONET)
         checkpoints["convonet-objects (shipped)"] = str(model_path("convonet-objects"))
+        checkpoints["sap-objects (shipped)"] = str(model_path("sap-objects"))
     print(f"# bench_convonet: {dataset.root}, torch threads {torch.get_num_threads()}")
     print(f"versions: {versions()}\n")
     print(f"## Inference per object ({args.split} split, MISE 32^3 + 2 refinements, CPU)\n")

@@ -14,8 +14,10 @@ variant costs no more than a fast one.
         [--max-seconds 1200] [--per-class 3] [--threads 1] [--png out/fidelity.png]
 
 Method names: ``onet`` (the demo's CPU-sized ONet: c_dim and hidden 128, lr 1e-3), the ConvONet
-variants of ``core.methods.convonet.VARIANTS``, and ``scene`` (``convonet-scene``, the room model:
-a local 32^3 grid U-Net on crops of a 5 cm lattice, sliding windows over the whole room). Every
+variants of ``core.methods.convonet.VARIANTS``, ``scene`` (``convonet-scene``, the room model:
+a local 32^3 grid U-Net on crops of a 5 cm lattice, sliding windows over the whole room) and
+``sap`` (``sap-learned`` with the 3-plane 64^2 encoder, DPSR at 128^3: issue 11's convergence
+table against ``triplane64``). Every
 method gets the same batch (``--batch-size``, default 16), lr (``--lr``, default 5e-4 for
 ConvONet) and data.
 """
@@ -41,6 +43,7 @@ from core.evaluate import mesh_scores  # noqa: E402
 from core.methods.convonet import VARIANTS, ConvONetConfig, ConvONetModelConfig  # noqa: E402
 from core.methods.convonet_scene_spec import ConvONetSceneConfig  # noqa: E402
 from core.methods.onet import ONetConfig, ONetModelConfig  # noqa: E402
+from core.methods.sap_net import SAPNetConfig, SAPNetModelConfig  # noqa: E402
 from core.model_zoo import model_path  # noqa: E402
 from core.registry import config_fields, get_method, replace_paths  # noqa: E402
 from core.trainer import TrainConfig, Trainer, load_trained  # noqa: E402
@@ -60,11 +63,14 @@ def method_setup(
         method, config, default_lr = "onet", ONetConfig(model=cpu), 1e-3
     elif name == "scene":
         method, config, default_lr = "convonet-scene", ConvONetSceneConfig(), 5e-4
+    elif name == "sap":  # learned SAP with the shipped sap-objects' encoder: 3 planes of 64^2
+        model = SAPNetModelConfig(features="triplane", plane_resolution=64)
+        method, config, default_lr = "sap-learned", SAPNetConfig(model=model), 5e-4
     elif name in VARIANTS:
         model = ConvONetModelConfig(**VARIANTS[name])  # type: ignore[arg-type]
         method, config, default_lr = "convonet", ConvONetConfig(model=model), 5e-4
     else:
-        raise SystemExit(f"unknown method {name!r}: onet, scene or one of {sorted(VARIANTS)}")
+        raise SystemExit(f"unknown method {name!r}: onet, scene, sap or one of {sorted(VARIANTS)}")
     if n_inputs is not None:
         config = dataclasses.replace(
             config, data=dataclasses.replace(config.data, n_inputs=n_inputs)

@@ -82,9 +82,19 @@ def render_seconds(m: SRNModelConfig, pixels: int = 128 * 128) -> float:
     return time.perf_counter() - t0
 
 
-def single_scene(dataset: str, instance: str | None, budgets: list[float], lr: float) -> None:
+def single_scene(
+    dataset: str,
+    instance: str | None,
+    budgets: list[float],
+    lr: float,
+    threads: int = 2,
+    train_args: list[str] | None = None,
+    keep: Path | None = None,
+) -> None:
     """One training run of max(budgets) CPU seconds; for each budget, the best held-out PSNR
-    among the validations whose training time (the log's ``time``) fits in it."""
+    among the validations whose training time (the log's ``time``) fits in it. ``train_args``
+    go to ``core train srn`` after the bench's own (later flags win); ``keep``: the run's folder
+    is copied there (its renders/ strips, log and checkpoint)."""
     from core.cli import main as core_main
     from datagen.dataset import Dataset
 
@@ -97,14 +107,20 @@ def single_scene(dataset: str, instance: str | None, budgets: list[float], lr: f
         argv = [
             "train", "srn", "--dataset", str(one), "--out", str(out), "--model.single-scene",
             "--iterations", "1000000", "--max-seconds", str(max(budgets)), "--validate-every",
-            "100", "--lr", str(lr), "--no-progress-bar", "--threads", "2", *CPU_FLAGS,
+            "100", "--lr", str(lr), "--no-progress-bar", "--threads", str(threads), *CPU_FLAGS,
+            *(train_args or []),
         ]  # fmt: skip
+        print("core " + " ".join(argv[:1] + argv[1:]), flush=True)
         core_main(argv)
+        if keep is not None:
+            import shutil
+
+            shutil.copytree(out, keep, dirs_exist_ok=True)
         log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
         vals = [(r["time"], r["iteration"], r["val_psnr"]) for r in log if "val_psnr" in r]
         print(
             f"\n## Single scene ({iid} of {dataset}, held-out views at 64^2, CPU-sized network, "
-            f"lr {lr})\n"
+            f"lr {lr}, {threads} thread(s), extra flags {' '.join(train_args or []) or 'none'})\n"
         )
         print("| CPU budget (s) | iterations | best held-out PSNR (dB) | floor |")
         print("|---:|---:|---:|---|")
@@ -141,8 +157,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budgets", type=float, nargs="*", default=[300.0, 1200.0])
     p.add_argument("--lr", type=float, default=1e-4, help="single-scene learning rate")
     p.add_argument("--skip-rates", action="store_true", help="only the single-scene run")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--train-args",
+        default="",
+        help="more `core train srn` flags for the single-scene run, one string "
+        '(e.g. "--model.phi-frequencies 6 --lr-schedule cosine")',
+    )
+    p.add_argument("--keep", type=Path, help="copy the single-scene run's folder here")
     args = p.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     print(f"# bench_srn: torch threads {torch.get_num_threads()}; versions {versions()}\n")
     if not args.skip_rates:
         print(
@@ -154,7 +178,10 @@ def main(argv: list[str] | None = None) -> int:
             r64, r128 = step_rate(m, 64 * 64), step_rate(m, 128 * 128, steps=2)
             print(f"| {name} | {r64:.3f} | {r128:.3f} | {render_seconds(m):.2f} |")
     if args.budgets and Path(args.dataset).is_dir():
-        single_scene(args.dataset, args.instance, args.budgets, args.lr)
+        single_scene(
+            args.dataset, args.instance, args.budgets, args.lr, args.threads,
+            args.train_args.split(), args.keep,
+        )  # fmt: skip
     return 0
 
 

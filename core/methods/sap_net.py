@@ -103,13 +103,29 @@ class SAPNet(nn.Module):
         return interpolate(chi, unit_from_canonical(points).clamp(0, 1 - 1e-6)) < 0
 
     @torch.no_grad()
-    def mesh(self, inputs: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """One shape's inputs (T, 3) -> its zero level: canonical vertices (V, 3), faces (F, 3)."""
+    def mesh(
+        self, inputs: torch.Tensor, seconds: dict[str, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One shape's inputs (T, 3) -> its zero level: canonical vertices (V, 3), faces (F, 3).
+        ``seconds``, when given, gets each stage's wall time: ``encode`` (the network, to
+        oriented points), ``evaluate`` (DPSR) and ``marching_cubes``."""
+        import time
+
         from core.dpsr import canonical_from_unit
 
-        chi = self(inputs[None])[0]
+        m = self.config.model
+        t0 = time.perf_counter()
+        points, normals = self.oriented_points(inputs[None])
+        t1 = time.perf_counter()
+        chi = dpsr(unit_from_canonical(points), normals, m.psr_resolution, m.psr_sigma)[0]
+        t2 = time.perf_counter()
         verts, faces = marching_cubes(chi)
-        return canonical_from_unit(verts).cpu().numpy().astype(np.float64), faces
+        out = canonical_from_unit(verts).cpu().numpy().astype(np.float64), faces
+        if seconds is not None:
+            seconds.update(
+                encode=t1 - t0, evaluate=t2 - t1, marching_cubes=time.perf_counter() - t2
+            )
+        return out
 
 
 # --- the ground truth -------------------------------------------------------------------------

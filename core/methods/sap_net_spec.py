@@ -119,13 +119,15 @@ class SAPLearnedSpec(MethodSpec):
 
         inputs, _ = load_input_cloud(instance, config.data, options.input_seed, CANONICAL_SPAN)
         t0 = time.perf_counter()
+        stages: dict[str, float] = {}
         with eval_mode(model):
-            verts, faces = model.mesh(torch.as_tensor(inputs, device=device))
+            verts, faces = model.mesh(torch.as_tensor(inputs, device=device), stages)
         mesh = trimesh.Trimesh(verts, faces, process=True)
         return Reconstruction(
             mesh=mesh,
             extras={
                 "seconds": time.perf_counter() - t0,
+                "seconds_by_stage": stages,  # encode: network; evaluate: DPSR; marching cubes
                 "psr_resolution": config.model.psr_resolution,
                 "watertight": bool(mesh.is_watertight),
                 "is_volume": bool(mesh.is_volume),

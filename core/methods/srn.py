@@ -46,6 +46,9 @@ class SRNModelConfig:
     generator_hidden: int = bounded(256, ge=1)
     generator_layers: int = bounded(5, ge=1)
     single_scene: bool = False  # True: phi's own weights, no hypernetwork and no latents
+    # Not in the paper: phi reads [x, sin(2^k pi x), cos(2^k pi x)] for k < phi_frequencies (the
+    # positional encoding of NeRF); 0 is the published phi on raw coordinates.
+    phi_frequencies: int = bounded(0, ge=0, le=12)
     n_latents: int = bounded(0, ge=0)  # one per training instance; 0: set from the dataset
 
     def __post_init__(self) -> None:
@@ -113,7 +116,9 @@ class SRNConfig:
 
 
 def _layer_sizes(m: SRNModelConfig) -> list[tuple[int, int]]:
-    return [(3, m.phi_hidden)] + [(m.phi_hidden, m.phi_hidden)] * (m.phi_layers - 1)
+    return [(3 + 6 * m.phi_frequencies, m.phi_hidden)] + [(m.phi_hidden, m.phi_hidden)] * (
+        m.phi_layers - 1
+    )
 
 
 class HyperLinear(nn.Module):
@@ -140,14 +145,25 @@ class HyperLinear(nn.Module):
         return w, out[:, self.n_in * self.n_out :]
 
 
-class Phi:
-    """phi with given weights: a list of (weight (B, out, in), bias (B, out)) per layer."""
+def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
+    """x (..., 3) -> (..., 3 + 6 * frequencies): x, then sin and cos of 2^k pi x, k < frequencies."""
+    if frequencies == 0:
+        return x
+    scales = torch.pi * 2.0 ** torch.arange(frequencies, device=x.device, dtype=x.dtype)
+    angles = (x[..., None, :] * scales[:, None]).flatten(-2)  # (..., 3 * frequencies)
+    return torch.cat([x, torch.sin(angles), torch.cos(angles)], dim=-1)
 
-    def __init__(self, layers: list[tuple[torch.Tensor, torch.Tensor]]):
-        self.layers = layers
+
+class Phi:
+    """phi with given weights: a list of (weight (B, out, in), bias (B, out)) per layer, reading
+    canonical points through :func:`positional_encoding` with ``frequencies``."""
+
+    def __init__(self, layers: list[tuple[torch.Tensor, torch.Tensor]], frequencies: int = 0):
+        self.layers, self.frequencies = layers, frequencies
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, R, 3) -> features (B, R, F)."""
+        x = positional_encoding(x, self.frequencies)
         for w, b in self.layers:
             x = torch.baddbmm(b[:, None, :], x, w.transpose(1, 2))
             x = F.relu(F.layer_norm(x, x.shape[-1:]))
@@ -233,15 +249,17 @@ class SRN(nn.Module):
 
     def phi(self, z: torch.Tensor | None, batch: int) -> Phi:
         """phi for latents z (B, Z) (class mode) or phi's own weights repeated B times."""
-        if self.config.model.single_scene:
+        m = self.config.model
+        if m.single_scene:
             return Phi(
                 [
                     (lin.weight.expand(batch, -1, -1), lin.bias.expand(batch, -1))
                     for lin in self.phi_layers
-                ]
+                ],
+                m.phi_frequencies,
             )
         assert z is not None
-        return Phi([hyper(z) for hyper in self.hyper])
+        return Phi([hyper(z) for hyper in self.hyper], m.phi_frequencies)
 
     def latent(self, index: torch.Tensor) -> torch.Tensor | None:
         return None if self.config.model.single_scene else self.latents(index)

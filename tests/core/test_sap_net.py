@@ -143,6 +143,9 @@ def test_train_reconstruct_eval_through_the_cli(
         doc = json.loads((bundles / iid / "bundle.json").read_text())
         assert doc["method"] == "sap-learned"
         assert doc["reconstruction"]["watertight"] and doc["reconstruction"]["is_volume"]
+        stages = doc["reconstruction"]["seconds_by_stage"]  # network, DPSR, marching cubes
+        assert set(stages) == {"encode", "evaluate", "marching_cubes"}
+        assert 0 < sum(stages.values()) <= doc["reconstruction"]["seconds"]
     ev = tmp_path / "eval"
     assert main(["eval", "--checkpoint", ckpt, "--split", "test", "--out", str(ev)]) == 0
     assert json.loads((ev / "metrics.json").read_text())["method"] == "sap-learned"

@@ -69,6 +69,29 @@ def test_published_initialisation_and_gradients_everywhere() -> None:
     torch.testing.assert_close(out["steps"][0], torch.full((1, 10), 0.05))  # the mean start
 
 
+def test_positional_encoding_is_off_by_default_and_widens_phi_when_on() -> None:
+    """phi_frequencies 0 (the paper's phi) feeds raw coordinates; L > 0 feeds x, sin and cos of
+    2^k pi x (k < L), in class and single-scene mode alike."""
+    from core.methods.srn import positional_encoding
+
+    x = torch.tensor([[0.25, -0.5, 0.125]])
+    assert positional_encoding(x, 0) is x
+    enc = positional_encoding(x, 2)
+    assert enc.shape == (1, 15)
+    torch.testing.assert_close(enc[0, :3], x[0])
+    torch.testing.assert_close(enc[0, 3:9], torch.sin(torch.pi * torch.cat([x[0], 2 * x[0]])))
+    torch.testing.assert_close(enc[0, 9:], torch.cos(torch.pi * torch.cat([x[0], 2 * x[0]])))
+    o = torch.zeros(1, 5, 3)
+    d = torch.nn.functional.normalize(torch.randn(1, 5, 3), dim=-1)
+    for single in (False, True):
+        m = SRNModelConfig(**{**TINY.__dict__, "phi_frequencies": 3, "single_scene": single})
+        model = SRN(SRNConfig(model=m))
+        first = model.phi_layers[0].weight if single else model.hyper[0].n_in
+        assert (first.shape[1] if single else first) == 3 + 18
+        out = model.render(model.latent(torch.tensor([0])), o, d)
+        assert out["rgb"].shape == (1, 5, 3) and torch.isfinite(out["rgb"]).all()
+
+
 def test_resampling_keeps_the_pixel_centre_convention() -> None:
     """A 2 x 2 block's mean sits at the block's centre: K' = K / 2 in its first two rows."""
     K = np.array([[50.0, 0, 24.3], [0, 52.0, 23.9], [0, 0, 1]])
