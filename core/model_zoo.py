@@ -31,6 +31,15 @@ CARD_KIND = "neural-scenes-model-card"
 _NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 #: The files of an instance that the occupancy methods train on (what the data hash covers).
 TRAINING_FILES = ("points.npz", "pointcloud.npz")
+#: What an image method (SRN) trains on: the cameras and the RGB images (shell patterns).
+IMAGE_TRAINING_FILES = ("cameras.json", "rgb/*")
+
+
+def training_files(train_inputs: tuple[str, ...]) -> tuple[str, ...]:
+    """The instance files (names or shell patterns) behind a method's ``train_inputs``."""
+    names = {"points": ("points.npz",), "pointcloud": ("pointcloud.npz",)}
+    names["views"] = IMAGE_TRAINING_FILES
+    return tuple(f for k in train_inputs for f in names.get(k, ()))
 
 
 class ModelZooError(ValueError):
@@ -69,21 +78,30 @@ def read_card(name: str, root: Path = MODELS_DIR) -> dict[str, Any]:
     return card
 
 
-def training_data_sha256(dataset: Dataset, splits: tuple[str, ...] = ("train", "val")) -> str:
+def training_data_sha256(
+    dataset: Dataset,
+    splits: tuple[str, ...] = ("train", "val"),
+    files: tuple[str, ...] = TRAINING_FILES,
+) -> str:
     """One sha256 over what training read: for every instance of ``splits`` (sorted ids), the
-    manifest's sha256 of its points.npz and pointcloud.npz. Independent of timings, render
-    settings and the images, so two renders of the same seeds give the same hash."""
+    manifest's sha256 of its ``files`` (names, or shell patterns such as ``rgb/*`` matched
+    against the manifest's records, sorted). Independent of timings and of the files training
+    did not read (for the occupancy methods: render settings and images), so two renders of the
+    same seeds give the same hash."""
+    from fnmatch import fnmatchcase
+
     records = dataset.manifest.get("instances", {})
     lines = []
     for split in splits:
         if not dataset.has_split(split):
             continue
         for iid in sorted(dataset.split(split)):
-            files = records.get(iid, {}).get("sha256", {})
-            for name in TRAINING_FILES:
-                if name not in files:
+            have = records.get(iid, {}).get("sha256", {})
+            for pattern in files:
+                names = sorted(n for n in have if fnmatchcase(n, pattern))
+                if not names:
                     raise DatasetError(
-                        dataset.root / "manifest.json", f"{iid} has no sha256 for {name}"
+                        dataset.root / "manifest.json", f"{iid} has no sha256 for {pattern}"
                     )
-                lines.append(f"{split} {iid}/{name} {files[name]}\n")
+                lines += [f"{split} {iid}/{name} {have[name]}\n" for name in names]
     return hashlib.sha256("".join(lines).encode()).hexdigest()

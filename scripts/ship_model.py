@@ -64,6 +64,14 @@ TRAIN_ROOMS_RENDER = [
     "--near-surface", "0.5", "--workers", "2", "--no-progress",
 ]  # fmt: skip
 
+#: The SRN class model's data: 30 seed-4 plain-material mugs (21 train / 3 val / 6 test), 16 views
+#: each at 64 px, the resolution it trains at (SRN reads cameras.json and the RGB images).
+TRAIN_SRN_MUGS_RENDER = [
+    "-m", "datagen", "render", "out/train-srn-mugs", "--classes", "mug", "--instances", "30",
+    "--views", "16", "--resolution", "64", "--texture", "none", "--seed", "4",
+    "--points", "20000", "--surface-points", "20000", "--workers", "1", "--no-progress",
+]  # fmt: skip
+
 MODELS: dict[str, dict[str, Any]] = {
     "convonet-objects": {
         "summary": "3-plane 64^2 ConvONet for chairs, tables, mugs and lamps from 3,000 noisy points",
@@ -134,6 +142,30 @@ MODELS: dict[str, dict[str, Any]] = {
         "19 s per iteration. Retrain with the same command and a larger --iterations (or batch "
         "32 as published, on a GPU) for a better model.",
     },
+    "srn-mugs": {
+        "summary": "SRN class model (hypernetwork over auto-decoded latents, LSTM ray marcher) "
+        "for plain-material mugs at 64 px, for few-shot novel views of unseen mugs",
+        "data": "out/train-srn-mugs",
+        "run": "out/models/srn-mugs",
+        "render": TRAIN_SRN_MUGS_RENDER,
+        # CPU-sized: phi, hypernetwork and generator 64 wide and latents of 64 (published 256),
+        # lr 5e-4 (published 5e-5 for days on a GPU), and the marcher starting 1.0 canonical
+        # units from the camera (published 0.05: our cameras sit 1.7-2.0 units off the centre,
+        # so from 0.05 the LSTM first has to learn a step of about 1.2 units).
+        "train": [
+            "-m", "core", "train", "srn", "--dataset", "out/train-srn-mugs",
+            "--out", "out/models/srn-mugs", "--iterations", "6000",
+            "--validate-every", "500", "--checkpoint-every", "250", "--threads", "1",
+            "--batch-size", "4", "--lr", "5e-4", "--val-points", "20000", "--seed", "0",
+            "--val-instances", "6", "--model.latent-dim", "64", "--model.phi-hidden", "64",
+            "--model.hyper-hidden", "64", "--model.generator-hidden", "64",
+            "--model.init-depth", "1.0", "--data.resolution", "64", "--no-progress-bar",
+        ],
+        "threads": 1,
+        "eval_sets": ("heldout",),
+        "eval_options": ["-o", "shots=2"],
+        "extra_evals": {"heldout-1shot": ["-o", "shots=1"]},
+    },
 }  # fmt: skip
 
 
@@ -170,11 +202,13 @@ def machine(name: str | None = None) -> dict[str, Any]:
     }
 
 
-def _evaluate(name: str, checkpoint: Path, dataset: str, out: Path, env=None) -> dict[str, Any]:
+def _evaluate(
+    name: str, checkpoint: Path, dataset: str, out: Path, env=None, options: list[str] | None = None
+) -> dict[str, Any]:
     if out.exists():
         shutil.rmtree(out)  # our own evaluation folder under the run (core eval refuses others)
     threads = _pins(name)["OMP_NUM_THREADS"]
-    options = MODELS[name].get("eval_options", [])
+    options = MODELS[name].get("eval_options", []) if options is None else options
     _run(["-m", "core", "eval", "--checkpoint", str(checkpoint), "--dataset", dataset,
           "--split", "test", "--out", str(out), "--threads", threads, *options],
          env, name)  # fmt: skip
@@ -197,7 +231,8 @@ def card(name: str) -> dict[str, Any]:
     """Evaluate the finished run of model ``name`` and write models/<name>/ (model, card)."""
     import torch
 
-    from core.model_zoo import training_data_sha256
+    from core.model_zoo import training_data_sha256, training_files
+    from core.registry import get_method
     from datagen.dataset import Dataset
 
     m = MODELS[name]
@@ -208,13 +243,25 @@ def card(name: str) -> dict[str, Any]:
     if "demo" in sets and not (ROOT / "out/demo/dataset/manifest.json").exists():
         _run(DEMO_RENDER)
     dataset = Dataset(ROOT / m["data"])
+    spec = get_method(doc["method"])
+    metric = spec.val_metric
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
-    val = [(r["iteration"], r["val_iou"]) for r in log if "val_iou" in r]
+    val = [(r["iteration"], r[f"val_{metric}"]) for r in log if f"val_{metric}" in r]
     evaluation = {
         key: _evaluate(name, best, data, run / f"eval-{key}", m.get("environment"))
         for key, data in (("heldout", m["data"]), ("demo", "out/demo/dataset"))
         if key in sets
     }
+    # More evaluations of the held-out split with other options (SRN: 1-shot beside 2-shot).
+    for key, options in m.get("extra_evals", {}).items():
+        evaluation[key] = _evaluate(
+            name, best, m["data"], run / f"eval-{key}", m.get("environment"), options
+        )
+    # What training read: the occupancy methods their samples of the train and val instances;
+    # an image method the cameras and images of its training instances (it never reads val).
+    images = "views" in spec.train_inputs
+    data_splits = ("train",) if images else ("train", "val")
+    files = training_files(spec.train_inputs)
     last = torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")
     doc_card = {
         "kind": CARD_KIND,
@@ -233,13 +280,14 @@ def card(name: str) -> dict[str, Any]:
             "seed": dataset.seed,
             "classes": dataset.manifest["classes"],
             "splits": {s: len(dataset.split(s)) for s in ("train", "val", "test")},
-            "sha256": training_data_sha256(dataset),
-            "sha256_covers": "points.npz and pointcloud.npz of the train and val instances "
-            "(core.model_zoo.training_data_sha256)",
+            "sha256": training_data_sha256(dataset, data_splits, files),
+            "sha256_covers": f"{' and '.join(files)} of the {' and '.join(data_splits)} "
+            "instances (core.model_zoo.training_data_sha256)",
         },
         "iterations": int(last["iteration"]),
         "best_iteration": int(doc["iteration"]),
-        "best_val_iou": doc["best"]["value"],
+        "val_metric": metric,
+        "best_val": doc["best"]["value"],
         "val_curve": val,
         "wall_time_s": round(float(last["elapsed"]), 1),
         "machine": machine(name),
@@ -260,9 +308,21 @@ def card(name: str) -> dict[str, Any]:
     return doc_card
 
 
-def _table(ev: dict[str, Any]) -> list[str]:
-    cols = [("iou", "IoU"), ("chamfer_l1", "Chamfer-L1"), ("normal_consistency", "NC"),
-            ("fscore@0.01", "F@1%")]  # fmt: skip
+MESH_COLUMNS = [("iou", "IoU"), ("chamfer_l1", "Chamfer-L1"), ("normal_consistency", "NC"),
+                ("fscore@0.01", "F@1%")]  # fmt: skip
+#: An image method's table: its PSNR/SSIM, the paper's two baselines on the same views, and the
+#: metrics of the mesh made from its rendered depth.
+IMAGE_COLUMNS = [("psnr", "PSNR dB"), ("ssim", "SSIM"), ("psnr_mean_colour", "mean-colour PSNR"),
+                 ("psnr_nearest_view", "nearest-view PSNR"), ("ssim_nearest_view",
+                 "nearest-view SSIM"), ("iou", "mesh IoU"), ("chamfer_l1", "mesh Chamfer-L1")]  # fmt: skip
+METRIC_NAMES = {"iou": "IoU", "psnr": "PSNR (dB)"}
+
+
+def _images(c: dict[str, Any]) -> bool:
+    return c.get("val_metric") == "psnr"
+
+
+def _table(ev: dict[str, Any], cols: list[tuple[str, str]] = MESH_COLUMNS) -> list[str]:
     lines = ["| | " + " | ".join(c[1] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
     for cls, row in sorted(ev["per_class"].items()):
         lines.append(f"| {cls} | " + " | ".join(f"{row[c[0]]:.4f}" for c in cols) + " |")
@@ -318,8 +378,9 @@ def card_markdown(c: dict[str, Any]) -> str:
         f"{d['splits']['test']} test instances; sha256 `{d['sha256']}` ({d['sha256_covers']}).",
         f"- {c['iterations']} iterations (batch {c['train_config']['batch_size']}, "
         f"{c['train_config']['optimizer']} lr {c['train_config']['lr']}); the shipped weights "
-        f"are iteration {c['best_iteration']}'s, the best validation IoU "
-        f"({c['best_val_iou']:.4f}).",
+        f"are iteration {c['best_iteration']}'s, the best validation "
+        f"{METRIC_NAMES[c.get('val_metric', 'iou')]} "
+        f"({c.get('best_val', c.get('best_val_iou')):.4f}).",
         f"- Training wall time {c['wall_time_s'] / 60:.1f} min on {mc['cpu']} "
         f"({mc['threads']} thread{'s' if mc['threads'] != 1 else ''} of {mc['cores']} cores, no GPU), "
         f"{mc['platform']}.",
@@ -329,13 +390,19 @@ def card_markdown(c: dict[str, Any]) -> str:
         *([f"**Note.** {c['note']}", ""] if c.get("note") else []),
         "## Evaluation on held-out instances",
         "",
-        "Canonical frame (longest side 1), " + _extraction(c) + f", {_inputs(c)} noisy input "
-        "points (sigma 0.005); Chamfer-L1 = (accuracy + completeness) / 2, not x10.",
-        "",
-        f"Training dataset's test split (seed {d['seed']}, instances training never saw):",
-        "",
-        *_table(c["evaluation"]["heldout"]),
-        "",
+        *(
+            _image_evaluation(c)
+            if _images(c)
+            else [
+                "Canonical frame (longest side 1), " + _extraction(c) + f", {_inputs(c)} noisy "
+                "input points (sigma 0.005); Chamfer-L1 = (accuracy + completeness) / 2, not x10.",
+                "",
+                f"Training dataset's test split (seed {d['seed']}, instances training never saw):",
+                "",
+                *_table(c["evaluation"]["heldout"]),
+                "",
+            ]
+        ),
         *(
             [
                 "The README demo's test split (`out/demo/dataset`, seed 0):",
@@ -348,12 +415,29 @@ def card_markdown(c: dict[str, Any]) -> str:
         ),
         f"Command: `{c['evaluation']['heldout']['command']}`.",
         "",
-        "Validation IoU during training (iteration, IoU): "
-        + ", ".join(f"{i} {v:.3f}" for i, v in c["val_curve"])
-        + ".",
+        f"Validation {METRIC_NAMES[c.get('val_metric', 'iou')]} during training (iteration, "
+        "value): " + ", ".join(f"{i} {v:.3f}" for i, v in c["val_curve"]) + ".",
         "",
     ]
     return "\n".join(lines)
+
+
+def _image_evaluation(c: dict[str, Any]) -> list[str]:
+    """The card's evaluation text for an image method (SRN): unseen instances fitted few-shot."""
+    d = c["training_data"]
+    out = [
+        "Unseen instances (the training dataset's test split, seed "
+        f"{d['seed']}): the networks frozen, a fresh latent fitted to the first N views of each "
+        "(N-shot), its other views rendered at the dataset's resolution and scored against the "
+        "Cycles renders composited on white. Baselines on the same views, as in the SRN paper: "
+        "the mean colour of the N known views as a flat image, and the known view whose camera "
+        "is nearest in direction. The mesh: the rendered views' depth back-projected to oriented "
+        "points, DPSR at 128^3, marching cubes (canonical frame).",
+        "",
+    ]
+    for ev in c["evaluation"].values():
+        out += [f"`{ev['command']}`:", "", *_table(ev, IMAGE_COLUMNS), ""]
+    return out
 
 
 def main() -> int:

@@ -76,6 +76,8 @@ def test_the_cards_command_retrains_the_same_configuration(
     argv = _replace(argv, "--validate-every", "1")
     argv = _replace(argv, "--checkpoint-every", "1")
     argv = _replace(argv, "--val-points", "500")
+    if "--data.resolution" in argv:  # an image method: the synthetic views are 48 px across
+        argv = _replace(argv, "--data.resolution", "24")
     assert main(argv) == 0
     doc = torch.load(tmp_path / "run" / "model_best.pt", weights_only=True, map_location="cpu")
     assert doc["method"] == card["method"]
@@ -83,7 +85,12 @@ def test_the_cards_command_retrains_the_same_configuration(
     # default that reproduces the old behaviour) is filled in the way loading fills it.
     cls = get_method(card["method"]).config_cls
     canonical = config_to_dict(config_from_dict(cls, card["method_config"]))
-    assert doc["method_config"] == canonical
+    mine_config = doc["method_config"]
+    if "--data.resolution" in argv:  # what the test changed, and the latents of its dataset
+        mine_config["data"]["resolution"] = canonical["data"]["resolution"]
+        for key in ("latent_ids", "n_latents"):
+            mine_config["model"][key] = canonical["model"][key]
+    assert mine_config == canonical
     mine = {k: v for k, v in doc["train_config"].items() if k not in RUN_SETTINGS}
     shipped = {k: v for k, v in card["train_config"].items() if k not in RUN_SETTINGS}
     assert mine == shipped
@@ -140,3 +147,22 @@ def test_training_data_hash_covers_what_training_reads(copy_dataset) -> None:
     doc["instances"][iid].setdefault("timings", {})["build"] = 123.0  # not covered
     (root / "manifest.json").write_text(json.dumps(doc))
     assert training_data_sha256(ds.Dataset(root)) != before
+    # An image method's hash (SRN: cameras and RGB images of the training instances) ignores the
+    # occupancy samples and changes with any one image.
+    from core.model_zoo import training_files
+
+    files = training_files(get_method("srn").train_inputs)
+    assert files == ("cameras.json", "rgb/*")
+    images = training_data_sha256(ds.Dataset(root), ("train",), files)
+    doc["instances"][iid]["sha256"]["pointcloud.npz"] = "1" * 64
+    (root / "manifest.json").write_text(json.dumps(doc))
+    assert training_data_sha256(ds.Dataset(root), ("train",), files) == images
+    rgb = sorted(k for k in doc["instances"][iid]["sha256"] if k.startswith("rgb/"))
+    assert len(rgb) > 1
+    doc["instances"][iid]["sha256"][rgb[-1]] = "2" * 64
+    (root / "manifest.json").write_text(json.dumps(doc))
+    assert training_data_sha256(ds.Dataset(root), ("train",), files) != images
+    del doc["instances"][iid]["sha256"]["cameras.json"]
+    (root / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(ds.DatasetError, match=r"no sha256 for cameras\.json"):
+        training_data_sha256(ds.Dataset(root), ("train",), files)
