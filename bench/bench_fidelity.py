@@ -3,7 +3,7 @@ same CPU time (issue 10's fidelity table), with a curve PNG.
 
 Each method trains once with the shared trainer (validation on the val split selects
 model_best.pt, as `core eval` scores a run); at every mark of ``--iterations`` the best model so
-far reconstructs the test split (MISE) and is scored: IoU, Chamfer-L1, normal consistency,
+far (``--score last``: the weights at the mark) reconstructs the test split and is scored: IoU, Chamfer-L1, normal consistency,
 F-score@1% (canonical frame, as in the ONet/ConvONet evaluation). The "same CPU time" table takes,
 for each budget of ``--seconds``, each method's last mark whose training time fits in it.
 A method stops before a mark its training time so far projects past ``--max-seconds``, so a slow
@@ -37,7 +37,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.checkpoint import BEST  # noqa: E402
+from core.checkpoint import BEST, LAST  # noqa: E402
 from core.cli import split_options  # noqa: E402
 from core.evaluate import mesh_scores  # noqa: E402
 from core.methods.convonet import VARIANTS, ConvONetConfig, ConvONetModelConfig  # noqa: E402
@@ -129,6 +129,13 @@ def main(argv: list[str] | None = None) -> int:
         help="also score a model trained elsewhere (a shipped model's name or a checkpoint), at "
         "the iteration and training time its checkpoint records",
     )
+    p.add_argument(
+        "--score",
+        choices=("best", "last"),
+        default="best",
+        help="score the best model so far by validation (as `core eval` scores a run) or the "
+        "weights at the mark (a convergence curve: the best-by-validation model may not move)",
+    )
     p.add_argument("--n-samples", type=int, default=100_000)
     p.add_argument("--png", default=None, help="write the curves here")
     p.add_argument("--seed", type=int, default=0)
@@ -172,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 rows.append(
                     {"iterations": mark, "seconds": trainer.elapsed,
-                     **score(Path(out) / BEST, instances, args.n_samples, options),
+                     **score(Path(out) / (BEST if args.score == "best" else LAST), instances,
+                             args.n_samples, options),
                      "eval_seconds": time.perf_counter() - t0}
                 )  # fmt: skip
                 print(f"{name} @ {mark}: {rows[-1]}", file=sys.stderr, flush=True)
@@ -190,7 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"## Fidelity on `{args.dataset}` ({len(instances)} test instances)\n")
     print("command: " + " ".join([Path(sys.executable).name, *sys.argv]) + "\n")
     print(
-        f"batch {args.batch_size}, torch threads {torch.get_num_threads()}; versions {versions()}\n"
+        f"batch {args.batch_size}, torch threads {torch.get_num_threads()}, scored: "
+        f"{'the best model so far by validation' if args.score == 'best' else 'the weights at each mark'}"
+        f"; versions {versions()}\n"
     )
     print("### Same iterations\n")
     print("| method | iterations | train s | IoU | Chamfer-L1 | NC | F@1% | empty |")

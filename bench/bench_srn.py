@@ -4,10 +4,13 @@
    for the published network sizes and the CPU-sized ones, batch 4, same run.
 2. Rendering one 128^2 view (16,384 rays), published and CPU sizes.
 3. Single-scene mode on one instance of a dataset: held-out PSNR at 64^2 after each CPU budget
-   (the floor: 25 dB within 20 minutes on 2 cores), from one run of ``python -m core train
-   srn`` as long as the largest budget, validated every 100 iterations.
+   (the floor: 25 dB within 20 minutes on 2 cores, judged on the last validation within the
+   budget), from one run of ``python -m core train srn`` as long as the largest budget,
+   validated every 100 iterations, with ``SINGLE_SCENE_FLAGS`` (marcher start 1.0, lr 1e-3
+   halved every 800 iterations) and the CPU-sized network.
 
-    .venv/bin/python bench/bench_srn.py [DATASET] [--instance ID] [--budgets 300 1200] [--lr 1e-4]
+    .venv/bin/python bench/bench_srn.py [DATASET] [--instance ID] [--budgets 300 1200] [--lr 1e-3]
+        [--threads 2] [--train-args "MORE core train FLAGS"] [--keep DIR]
     # the floor's object: one plain-material mug, 24 views (every 8th held out: 3)
     .venv/bin/python -m datagen render out/srn-mug --classes mug --instances 1 --views 24 \
         --texture none --seed 3
@@ -41,6 +44,12 @@ CPU_FLAGS = [
     "--model.latent-dim", "64", "--model.phi-hidden", "64", "--model.hyper-hidden", "64",
     "--model.generator-hidden", "64",
 ]  # fmt: skip
+#: The single-scene schedule that meets the floor: the marcher starts 1.0 canonical units off the
+#: camera (our cameras sit 1.7-2.0 units from the centre; from the published 0.05 the LSTM must
+#: first learn a 1.2-unit step: 15.8 dB after 300 s against 21.4), lr 1e-3 halved every 800
+#: iterations (a constant 1e-3 swings by 2 dB between validations late in the run).
+SINGLE_SCENE_FLAGS = ["--model.init-depth", "1.0", "--lr-schedule", "step", "--lr-step", "800",
+                      "--lr-gamma", "0.5"]  # fmt: skip
 
 
 def step_rate(m: SRNModelConfig, pixels: int, batch: int = 4, steps: int = 3) -> float:
@@ -108,7 +117,7 @@ def single_scene(
             "train", "srn", "--dataset", str(one), "--out", str(out), "--model.single-scene",
             "--iterations", "1000000", "--max-seconds", str(max(budgets)), "--validate-every",
             "100", "--lr", str(lr), "--no-progress-bar", "--threads", str(threads), *CPU_FLAGS,
-            *(train_args or []),
+            *SINGLE_SCENE_FLAGS, *(train_args or []),
         ]  # fmt: skip
         print("core " + " ".join(argv[:1] + argv[1:]), flush=True)
         core_main(argv)
@@ -122,14 +131,17 @@ def single_scene(
             f"\n## Single scene ({iid} of {dataset}, held-out views at 64^2, CPU-sized network, "
             f"lr {lr}, {threads} thread(s), extra flags {' '.join(train_args or []) or 'none'})\n"
         )
-        print("| CPU budget (s) | iterations | best held-out PSNR (dB) | floor |")
-        print("|---:|---:|---:|---|")
+        # The floor is judged on the last validation within the budget: the best one is selected
+        # on the very views it scores.
+        print("| CPU budget (s) | iterations | last validation PSNR (dB) | best (dB) | floor |")
+        print("|---:|---:|---:|---:|---|")
         for budget in sorted(budgets):
             fit = [v for v in vals if v[0] <= budget]
             its = max((v[1] for v in fit), default=0)
+            last = fit[-1][2] if fit else float("nan")
             best = max((v[2] for v in fit), default=float("nan"))
-            floor = ("holds" if best >= 25.0 else "MISSED") if budget >= 1200 else ""
-            print(f"| {budget:.0f} | {its} | {best:.2f} | {floor} |")
+            floor = ("holds" if last >= 25.0 else "MISSED") if budget >= 1200 else ""
+            print(f"| {budget:.0f} | {its} | {last:.2f} | {best:.2f} | {floor} |")
         print("\nvalidations (training seconds, iteration, PSNR):")
         print(", ".join(f"{t:.0f} s / {i}: {v:.2f}" for t, i, v in vals))
 
@@ -155,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dataset", nargs="?", default=str(ROOT / "out" / "demo" / "dataset"))
     p.add_argument("--instance")
     p.add_argument("--budgets", type=float, nargs="*", default=[300.0, 1200.0])
-    p.add_argument("--lr", type=float, default=1e-4, help="single-scene learning rate")
+    p.add_argument("--lr", type=float, default=1e-3, help="single-scene learning rate")
     p.add_argument("--skip-rates", action="store_true", help="only the single-scene run")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument(
