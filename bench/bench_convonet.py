@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-rooms", type=int, default=None, help="time the first N rooms")
     p.add_argument("--window-keep", type=int, default=None, help="cells per window and axis")
     p.add_argument("--only-rooms", action="store_true", help="only the rooms table")
+    p.add_argument("--only-inference", action="store_true", help="only the inference table")
     args = p.parse_args(argv)
     if args.rooms:
         ckpt = Path(args.room_model)
@@ -214,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             inference_table({k: Path(v) for k, v in checkpoints.items()}, dataset, args.split)
         )
     )
+    if args.only_inference:
+        return 0
     print(f"\n## Training step, batch {args.batch_size}, 2,048 queries, 3,000 inputs (CPU)\n")
     print("\n".join(training_table(dataset, args.batch_size, args.repeats, set(args.skip))))
     return 0
