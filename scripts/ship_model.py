@@ -150,8 +150,8 @@ MODELS: dict[str, dict[str, Any]] = {
         "render": TRAIN_SRN_MUGS_RENDER,
         # CPU-sized: phi, hypernetwork and generator 64 wide and latents of 64 (published 256),
         # lr 5e-4 (published 5e-5 for days on a GPU), and the marcher starting 1.0 canonical
-        # units from the camera (published 0.05: our cameras sit 1.7-2.0 units off the centre,
-        # so from 0.05 the LSTM first has to learn a step of about 1.2 units).
+        # units from the camera (published 0.05), nearer datagen's surfaces (cameras 1.7-2.0
+        # units from the centre; about the same as 0.05 in single-scene tests).
         "train": [
             "-m", "core", "train", "srn", "--dataset", "out/train-srn-mugs",
             "--out", "out/models/srn-mugs", "--iterations", "6000",

@@ -18,7 +18,10 @@ PyTorch, as published (``../shared/reference/METHODS.md``, SRN section).
 
 Frames and units: rays in the instance's canonical frame (:mod:`core.rays`); distances t in
 canonical units along unit directions. The canonical frame (longest side 1, centred) is the
-ShapeNet normalisation SRN was published on, so the published initial distance carries over.
+ShapeNet normalisation SRN was published on. The published initial distance (0.05) is the
+default; the CPU recipes (bench/bench_srn.py, models/srn-mugs) start the marcher at 1.0, nearer
+datagen's surfaces (cameras 1.7-2.0 canonical units from the centre), which measured about the
+same as 0.05 over the first 500 single-scene iterations (20.7 against 20.4 dB held out).
 """
 
 from __future__ import annotations

@@ -43,6 +43,9 @@ from datagen.dataset import CAMERAS, Dataset, DatasetError, Instance, composite
 @dataclass
 class SRNModelSettings(SRNModelConfig):
     latent_ids: str = ""  # comma-separated instance ids of the latents (set by training)
+    # Their manifest seeds, comma-separated (set by training): ids repeat across datasets
+    # (mug/000001 of every dataset), so an instance is a training one only if its seed matches.
+    latent_seeds: str = ""
 
 
 @dataclass
@@ -109,6 +112,12 @@ def load_view(instance: Instance, i: int, resolution: int | None) -> ViewRays:
         image.shape[1],
         image.shape[0],
     )
+
+
+def instance_seed(instance: Instance) -> str:
+    """The instance's seed in its dataset's manifest, as text ("" when the manifest has none)."""
+    seed = instance.record.get("seed")
+    return "" if seed is None else str(seed)
 
 
 def split_views(n: int, holdout: int) -> tuple[list[int], list[int]]:
@@ -257,12 +266,15 @@ class SRNSpec(MethodSpec):
                 f"{dataset.root}: single-scene SRN trains on one instance; the train split has "
                 f"{len(ids)} (make a dataset of one, or use class mode)"
             )
-        if m.latent_ids and m.latent_ids.split(",") != ids:
+        seeds = ",".join(instance_seed(dataset.instance(i)) for i in ids)
+        if (m.latent_ids and m.latent_ids.split(",") != ids) or (
+            m.latent_seeds and m.latent_seeds != seeds
+        ):
             raise RegistryError(
                 f"{dataset.root}: the train split is not the instances this model's latents were "
-                "made for (model.latent_ids)"
+                "made for (model.latent_ids, model.latent_seeds)"
             )
-        m.latent_ids = ",".join(ids)
+        m.latent_ids, m.latent_seeds = ",".join(ids), seeds
         m.n_latents = 0 if m.single_scene else len(ids)
         instances = [dataset.instance(i) for i in ids]
         from core import distributed
@@ -306,8 +318,13 @@ class SRNSpec(MethodSpec):
         from core.nn import eval_mode
 
         ids = config.model.latent_ids.split(",") if config.model.latent_ids else []
+        seeds = config.model.latent_seeds.split(",") if config.model.latent_seeds else []
         n = len(instance.views())
-        if instance.id in ids:
+        # A training instance: its id and (where the checkpoint records them) its seed match.
+        trained_on = instance.id in ids and (
+            not seeds or seeds[ids.index(instance.id)] == instance_seed(instance)
+        )
+        if trained_on:
             z = model.latent(torch.tensor([ids.index(instance.id)], device=device))
             known, held = split_views(n, config.data.holdout)
             # Novel views of a training instance: its held-out views (all, without a holdout).

@@ -172,6 +172,28 @@ def test_class_mode_trains_renders_and_fits_unseen_instances(
     assert "PSNR nearest view" in (ev / "metrics.md").read_text()
 
 
+def test_an_instance_of_another_dataset_with_a_training_id_is_unseen(
+    trained: Path, copy_dataset, tmp_path: Path
+) -> None:
+    """Ids repeat across datasets (mug/000001 of every render): the checkpoint records its
+    latents' seeds, and an instance whose id matches but whose seed does not is fitted few-shot,
+    not rendered with a training latent."""
+    doc = torch.load(trained / "model_best.pt", weights_only=True, map_location="cpu")
+    root = copy_dataset()
+    manifest = json.loads((root / ds.MANIFEST).read_text())
+    train_id = ds.Dataset(root).split("train")[0]
+    seeds = doc["method_config"]["model"]["latent_seeds"].split(",")
+    ids = doc["method_config"]["model"]["latent_ids"].split(",")
+    assert seeds[ids.index(train_id)] == str(manifest["instances"][train_id]["seed"])
+    manifest["instances"][train_id]["seed"] += 1  # the same id in another dataset
+    (root / ds.MANIFEST).write_text(json.dumps(manifest))
+    out = tmp_path / "other"
+    argv = ["reconstruct", "--checkpoint", str(trained / "model_best.pt"), "--dataset", str(root)]
+    argv += ["--instance", train_id, "--out", str(out), "-o", "fit_steps=3", "-o", "fit_rays=32"]
+    assert main(argv) == 0
+    assert json.loads((out / "bundle.json").read_text())["reconstruction"]["srn_mode"] == "2-shot"
+
+
 def test_single_scene_mode_learns_its_scene(make_dataset, synth, tmp_path: Path) -> None:
     """One instance, no hypernetwork: 150 steps at 1e-3 raise the held-out views' PSNR by 3 dB
     over the first validation (a white-background image of a coloured object)."""
