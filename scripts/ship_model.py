@@ -162,6 +162,13 @@ MODELS: dict[str, dict[str, Any]] = {
             "--model.init-depth", "1.0", "--data.resolution", "64", "--no-progress-bar",
         ],
         "threads": 1,
+        "note": "Not converged: validation PSNR (held-out views of training instances) still "
+        "rising at 6,000 iterations (24.4, 21.9, 25.0, 23.3, 25.2, 25.5 dB from 3,500 on). "
+        "Trained on one thread while other jobs used the other core (2.1 it/s); the run was "
+        "stopped once at iteration 4,000 and resumed from its checkpoint (resume is exact: "
+        "iteration 4,020's loss matched the first attempt's to every digit). Its rays start "
+        "1.0 canonical units off the camera, so it suits datagen's camera rigs (cameras "
+        "1.7-2.0 units from the object).",
         "eval_sets": ("heldout",),
         "eval_options": ["-o", "shots=2"],
         "extra_evals": {"heldout-1shot": ["-o", "shots=1"]},
