@@ -44,10 +44,11 @@ CPU_FLAGS = [
     "--model.latent-dim", "64", "--model.phi-hidden", "64", "--model.hyper-hidden", "64",
     "--model.generator-hidden", "64",
 ]  # fmt: skip
-#: The single-scene schedule that meets the floor: the marcher starts 1.0 canonical units off the
-#: camera (our cameras sit 1.7-2.0 units from the centre; from the published 0.05 the LSTM must
-#: first learn a 1.2-unit step: 15.8 dB after 300 s against 21.4), lr 1e-3 halved every 800
-#: iterations (a constant 1e-3 swings by 2 dB between validations late in the run).
+#: The single-scene schedule that meets the floor: lr 1e-3 (a constant 1e-4 gave 15.8 dB after
+#: 1,000 iterations, 1e-3 20.4-20.7 dB after 500) halved every 800 iterations (a constant 1e-3
+#: swings by 2 dB between validations late in the run), and the marcher starting 1.0 canonical
+#: units off the camera, nearer datagen's surfaces (about the same as the published 0.05 over
+#: 500 iterations: 20.7 against 20.4 dB).
 SINGLE_SCENE_FLAGS = ["--model.init-depth", "1.0", "--lr-schedule", "step", "--lr-step", "800",
                       "--lr-gamma", "0.5"]  # fmt: skip
 
