@@ -79,7 +79,8 @@ def test_the_cards_command_retrains_the_same_configuration(
     if "--data.resolution" in argv:  # an image method: the synthetic views are 48 px across
         argv = _replace(argv, "--data.resolution", "24")
     assert main(argv) == 0
-    doc = torch.load(tmp_path / "run" / "model_best.pt", weights_only=True, map_location="cpu")
+    # The last checkpoint (SRN on the synthetic views has no held-out view, so no "best" one).
+    doc = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True, map_location="cpu")
     assert doc["method"] == card["method"]
     # Compared in their canonical form: a field added after the model was trained (with a
     # default that reproduces the old behaviour) is filled in the way loading fills it.
@@ -88,7 +89,7 @@ def test_the_cards_command_retrains_the_same_configuration(
     mine_config = doc["method_config"]
     if "--data.resolution" in argv:  # what the test changed, and the latents of its dataset
         mine_config["data"]["resolution"] = canonical["data"]["resolution"]
-        for key in ("latent_ids", "n_latents"):
+        for key in ("latent_ids", "latent_seeds", "n_latents"):
             mine_config["model"][key] = canonical["model"][key]
     assert mine_config == canonical
     mine = {k: v for k, v in doc["train_config"].items() if k not in RUN_SETTINGS}
