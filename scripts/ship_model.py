@@ -423,7 +423,9 @@ def card_markdown(c: dict[str, Any]) -> str:
         f"Command: `{c['evaluation']['heldout']['command']}`.",
         "",
         f"Validation {METRIC_NAMES[c.get('val_metric', 'iou')]} during training (iteration, "
-        "value): " + ", ".join(f"{i} {v:.3f}" for i, v in c["val_curve"]) + ".",
+        f"{METRIC_NAMES[c.get('val_metric', 'iou')].split(' ')[0]}): "
+        + ", ".join(f"{i} {v:.3f}" for i, v in c["val_curve"])
+        + ".",
         "",
     ]
     return "\n".join(lines)
