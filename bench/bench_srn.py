@@ -120,7 +120,7 @@ def single_scene(
             "100", "--lr", str(lr), "--no-progress-bar", "--threads", str(threads), *CPU_FLAGS,
             *SINGLE_SCENE_FLAGS, *(train_args or []),
         ]  # fmt: skip
-        print("core " + " ".join(argv[:1] + argv[1:]), flush=True)
+        print("core " + " ".join(argv), flush=True)
         core_main(argv)
         if keep is not None:
             import shutil

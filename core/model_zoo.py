@@ -37,8 +37,8 @@ IMAGE_TRAINING_FILES = ("cameras.json", "rgb/*")
 
 def training_files(train_inputs: tuple[str, ...]) -> tuple[str, ...]:
     """The instance files (names or shell patterns) behind a method's ``train_inputs``."""
-    names = {"points": ("points.npz",), "pointcloud": ("pointcloud.npz",)}
-    names["views"] = IMAGE_TRAINING_FILES
+    names = {"points": ("points.npz",), "pointcloud": ("pointcloud.npz",),
+             "views": IMAGE_TRAINING_FILES}  # fmt: skip
     return tuple(f for k in train_inputs for f in names.get(k, ()))
 
 

@@ -87,8 +87,11 @@ class SAPNet(nn.Module):
         return points, F.normalize(normals, dim=-1, eps=1e-8)
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return self.indicator(*self.oriented_points(inputs))
+
+    def indicator(self, points: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        """Canonical oriented points (B, N, 3) x 2 -> chi (B, r, r, r) by DPSR."""
         m = self.config.model
-        points, normals = self.oriented_points(inputs)
         return dpsr(unit_from_canonical(points), normals, m.psr_resolution, m.psr_sigma)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -113,11 +116,10 @@ class SAPNet(nn.Module):
 
         from core.dpsr import canonical_from_unit
 
-        m = self.config.model
         t0 = time.perf_counter()
         points, normals = self.oriented_points(inputs[None])
         t1 = time.perf_counter()
-        chi = dpsr(unit_from_canonical(points), normals, m.psr_resolution, m.psr_sigma)[0]
+        chi = self.indicator(points, normals)[0]
         t2 = time.perf_counter()
         verts, faces = marching_cubes(chi)
         out = canonical_from_unit(verts).cpu().numpy().astype(np.float64), faces

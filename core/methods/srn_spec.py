@@ -266,7 +266,8 @@ class SRNSpec(MethodSpec):
                 f"{dataset.root}: single-scene SRN trains on one instance; the train split has "
                 f"{len(ids)} (make a dataset of one, or use class mode)"
             )
-        seeds = ",".join(instance_seed(dataset.instance(i)) for i in ids)
+        instances = [dataset.instance(i) for i in ids]
+        seeds = ",".join(instance_seed(inst) for inst in instances)
         if (m.latent_ids and m.latent_ids.split(",") != ids) or (
             m.latent_seeds and m.latent_seeds != seeds
         ):
@@ -276,7 +277,6 @@ class SRNSpec(MethodSpec):
             )
         m.latent_ids, m.latent_seeds = ",".join(ids), seeds
         m.n_latents = 0 if m.single_scene else len(ids)
-        instances = [dataset.instance(i) for i in ids]
         from core import distributed
 
         global_batch = int(train.batch_size or 1) * distributed.context().world_size
